@@ -1,0 +1,31 @@
+# dolfinx_efg: two commands do all the set-up on a fresh Debian 12 machine (as root).
+#   make demo   install what is missing, run the main demo, results under results/
+#   make test   install what is missing, run pytest serially and under mpirun -n 2
+VENV    := .venv
+PYTHON  := $(VENV)/bin/python
+MPIRUN  := mpirun --allow-run-as-root --oversubscribe -n 2
+PYTEST  := -m pytest -q tests
+export OMPI_MCA_rmaps_base_oversubscribe := 1
+
+.PHONY: setup demo test test-serial test-mpi clean
+
+setup:
+	@sh .ci/install-debian-packages
+	@test -x $(PYTHON) || /usr/bin/python3 -m venv --system-site-packages $(VENV)
+	@test -f $(VENV)/.editable || { $(PYTHON) -m pip install -q --no-build-isolation --no-deps -e . \
+		&& touch $(VENV)/.editable; }
+
+demo: setup
+	@$(PYTHON) demos/demo_upsetting.py --geometry plane-strain --friction 0.3 --reduction 0.5 \
+		--method fe --out results/upsetting
+
+test: setup test-serial test-mpi
+
+test-serial:
+	$(PYTHON) $(PYTEST)
+
+test-mpi:
+	$(MPIRUN) $(PYTHON) $(PYTEST)
+
+clean:
+	rm -rf $(VENV) results build *.egg-info

@@ -1,0 +1,192 @@
+# ---
+# jupytext:
+#   text_representation:
+#     extension: .py
+#     format_name: light
+# ---
+
+# # Upsetting of a billet between flat dies
+#
+# A rigid-plastic billet is compressed between a fixed flat bottom die at
+# $z = 0$ and a flat top die moving down at $1$ mm/s. The velocity $u$ minimises
+# the energy-rate functional of Liu, Dong & Li (2009), eq. (17),
+#
+# $$\Pi(u) = \int_V \bar\sigma\,\dot{\bar\varepsilon}\,\mathrm{d}V
+#   + \frac{\alpha}{2}\sum_c \frac{1}{V_c}\Big(\int_{V_c}\dot\varepsilon_V\,\mathrm{d}V\Big)^2
+#   - \int_{S_F} F_i u_i\,\mathrm{d}S ,$$
+#
+# with $\dot{\bar\varepsilon} = \sqrt{\tfrac23\dot\varepsilon:\dot\varepsilon}$ (eq. 23), the
+# volumetric penalty integrated with one point per cell, and constant shear
+# friction $\tau = m k \tfrac{2}{\pi}\arctan(|v_s|/u_0)$ on the dies. Newton's method
+# (eq. 18) solves each step; the nodes then move with the velocity.
+#
+# For frictionless dies the exact answer is homogeneous compression:
+#
+# * plane strain: $F = \tfrac{2}{\sqrt3}\,\sigma(\bar\varepsilon)\,w$,
+#   $\bar\varepsilon = \tfrac{2}{\sqrt3}\ln(h_0/h)$, $w = w_0 h_0/h$ (N per mm of depth);
+# * axisymmetric: $F = \sigma(\bar\varepsilon)\,\pi R^2$, $\bar\varepsilon = \ln(h_0/h)$,
+#   $R^2 = R_0^2 h_0/h$ (N).
+#
+# Run as a script:
+#
+#     python3 demos/demo_upsetting.py --geometry plane-strain --friction 0.3 \
+#         --reduction 0.5 --method fe --out results/upsetting
+#
+# It writes `load_stroke.csv`, `summary.json` and `load_stroke.png` in `--out`.
+
+# +
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+from mpi4py import MPI
+
+import dolfinx_efg as de
+from dolfinx_efg.output import plot_load_stroke, write_load_stroke, write_summary
+
+GEOMETRIES = ("plane-strain", "axisymmetric")
+METHODS = ("fe",)
+
+
+def exact_frictionless_load(geometry, material, width, height, stroke):
+    """Exact load of homogeneous compression at die displacement ``stroke`` (mm)."""
+    h = height - np.asarray(stroke, float)
+    if geometry == "plane-strain":
+        strain = 2.0 / np.sqrt(3.0) * np.log(height / h)
+        return 2.0 / np.sqrt(3.0) * material.flow_stress(strain) * width * height / h
+    strain = np.log(height / h)
+    return material.flow_stress(strain) * np.pi * width ** 2 * height / h
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description="Upsetting between flat dies (dolfinx_efg)")
+    parser.add_argument("--geometry", default="plane-strain", help="plane-strain or axisymmetric")
+    parser.add_argument("--friction", type=float, default=0.0, help="shear friction factor m in [0, 1]")
+    parser.add_argument("--reduction", type=float, default=0.5, help="height reduction, 0 < R < 1")
+    parser.add_argument("--method", default="fe", help="discretisation: " + ", ".join(METHODS))
+    parser.add_argument("--out", default="results/upsetting", help="output directory")
+    parser.add_argument("--symmetry", action="store_true",
+                        help="model half the billet (plane strain: x >= W/2 with a symmetry plane)")
+    parser.add_argument("--step", type=float, default=0.01,
+                        help="die stroke per step as a fraction of the initial height")
+    parser.add_argument("--resolution", type=int, default=1,
+                        help="refinement factor of the paper billets (1: 441 / 399 nodes)")
+    parser.add_argument("--penalty", type=float, default=de.SolverSettings.penalty)
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    if args.geometry not in GEOMETRIES:
+        parser.error(f"--geometry must be one of {', '.join(GEOMETRIES)}, got {args.geometry!r}")
+    if args.method not in METHODS:
+        parser.error(f"--method must be one of {', '.join(METHODS)}, got {args.method!r}")
+    if not (0.0 < args.reduction < 1.0):
+        parser.error(f"--reduction must be in (0, 1), got {args.reduction}")
+    if not (0.0 <= args.friction <= 1.0):
+        parser.error(f"--friction must be in [0, 1], got {args.friction}")
+    if not (0.0 < args.step < args.reduction):
+        parser.error(f"--step must be in (0, reduction), got {args.step}")
+    if args.resolution < 1:
+        parser.error(f"--resolution must be >= 1, got {args.resolution}")
+    return args
+# -
+
+
+# ## The model
+#
+# The paper's billets and materials: plane strain 40 x 40 mm with
+# $\bar\sigma = 68.9\,\bar\varepsilon^{0.1}$ MPa (eq. 29); axisymmetric $R = 20$ mm,
+# $h = 18$ mm with $\bar\sigma = 209\,\bar\varepsilon^{0.122}$ MPa (eq. 30). The full
+# billet is modelled; its vertical centre line (plane strain) or the axis
+# (axisymmetric) carries a frictionless symmetry condition, which removes the
+# rigid sideways motion and, for frictionless dies, the X-shaped shear
+# mechanisms that dissipate the same power as homogeneous compression.
+
+# +
+def build_model(args, comm=MPI.COMM_WORLD):
+    axisymmetric = args.geometry == "axisymmetric"
+    r = args.resolution
+    if axisymmetric:
+        billet = de.axisymmetric_billet(r, comm=comm)
+        material = de.PowerLaw(209.0, 0.122)
+    elif args.symmetry:
+        billet = de.rectangular_billet(20.0, 40.0, 10 * r, 20 * r, x0=20.0, comm=comm)
+        material = de.PowerLaw(68.9, 0.1)
+    else:
+        billet = de.plane_strain_billet(20 * r, comm=comm)
+        material = de.PowerLaw(68.9, 0.1)
+    height = billet.height
+    dies = [de.flat_die("top", billet.y0 + height, "down", velocity=(0.0, -1.0), friction=args.friction),
+            de.flat_die("bottom", billet.y0, "up", friction=args.friction)]
+    if axisymmetric:
+        planes = [de.SymmetryPlane("axis", (0.0, 0.0), (1.0, 0.0))]
+    else:
+        planes = [de.SymmetryPlane("centre line", (20.0, 0.0), (1.0, 0.0))]
+    fe_mesh = de.FEMesh(billet.mesh)
+    settings = de.SolverSettings(penalty=args.penalty)
+    solver = de.RigidPlasticSolver(fe_mesh, material, dies, planes, axisymmetric=axisymmetric,
+                                   height=height, settings=settings)
+    return billet, material, solver
+# -
+
+
+# ## Run and write the results
+
+# +
+def main(argv=None):
+    args = parse_args(argv)
+    comm = MPI.COMM_WORLD
+    start = time.perf_counter()
+    billet, material, solver = build_model(args, comm)
+    volume_initial = solver.volume()
+    stroke = args.reduction * billet.height
+    progress = None
+    if comm.rank == 0 and not args.quiet:
+        from tqdm import tqdm
+        progress = tqdm(total=stroke, unit="mm", desc="upsetting", leave=False, file=sys.stderr)
+
+    def report(record):
+        if progress is not None:
+            progress.update(record.dt * np.linalg.norm(solver.reference_die.velocity))
+            progress.set_postfix(load=f"{record.load:.4g}", newton=record.iterations)
+
+    solver.run(stroke, args.step * billet.height, callback=report)
+    if progress is not None:
+        progress.close()
+    wall = time.perf_counter() - start
+    strokes = np.array([r.stroke for r in solver.history])
+    loads = np.array([r.load for r in solver.history])
+    # Full width of a half model: double the load (the symmetry plane carries no force).
+    if args.symmetry and args.geometry == "plane-strain":
+        loads = 2.0 * loads
+    unit = "N/mm" if args.geometry == "plane-strain" else "N"
+    out = args.out
+    write_load_stroke(f"{out}/load_stroke.csv", strokes, loads, comm)
+    width = 40.0 if args.geometry == "plane-strain" else billet.width
+    reference = None
+    if args.friction == 0.0:
+        reference = (strokes, exact_frictionless_load(args.geometry, material, width, billet.height,
+                                                      strokes), "exact (homogeneous)")
+    plot_load_stroke(f"{out}/load_stroke.png", strokes, loads, f"{args.method}, m = {args.friction}",
+                     unit, reference, comm)
+    volume_final = solver.volume()
+    n_cells = comm.allreduce(solver.fe_mesh.n_cells_owned, op=MPI.SUM)
+    summary = {
+        "geometry": args.geometry, "method": args.method, "friction": args.friction,
+        "reduction": args.reduction, "symmetry": args.symmetry, "step": args.step,
+        "steps": len(solver.history), "newton_iterations": solver.total_iterations,
+        "wall_time_s": wall, "volume_initial": volume_initial, "volume_final": volume_final,
+        "volume_change": volume_final / volume_initial - 1.0,
+        "n_fe_cells": n_cells, "n_efg_nodes": 0, "ranks": comm.size, "load_unit": unit,
+        "final_stroke_mm": solver.stroke(), "final_load": float(loads[-1]),
+    }
+    write_summary(f"{out}/summary.json", summary, comm)
+    if comm.rank == 0 and not args.quiet:
+        print(json.dumps({k: summary[k] for k in ("steps", "newton_iterations", "wall_time_s",
+                                                  "volume_change", "final_load")}))
+    return summary, strokes, loads
+
+
+if __name__ == "__main__":
+    main()
+# -

@@ -1,0 +1,283 @@
+"""Node-to-die contact, symmetry planes and constant shear friction.
+
+Every constraint acts on the velocity *at a node*: for an FE node this is its
+own dof block; for a meshless node it is the interpolated velocity
+``v(x_I) = sum_J phi_J(x_I) u_J`` (the EFG issue supplies those weights), so one
+code serves dofs of both kinds. The contribution of a node is a small dense
+block on the combined [FE | extra] system (:mod:`dolfinx_efg.system`).
+
+Normal condition: the normal velocity of a contact node equals the die's,
+``g = (v - V_die) . n = 0``, imposed by an augmented-Lagrangian penalty
+(energy ``kappa/2 g^2 + lambda g``, multiplier update ``lambda += kappa g``
+during the Newton iterations). It works for curved dies (``n`` changes from node
+to node) and keeps the tangent symmetric positive definite; the multiplier
+makes the constraint exact at convergence with a moderate ``kappa``, so the
+conditioning stays good. ``kappa = contact_penalty * alpha * w_I`` where
+``alpha`` is the volumetric penalty and ``w_I`` the volume weight (1, or
+``2 pi r_I`` in axisymmetry, r_I floored at half a cell).
+
+Release: a contact node whose normal reaction turns tensile leaves the die.
+Capture: any boundary node reaching a die (including free-side nodes folding
+over in upsetting with friction) becomes a contact node and is put back on the
+die surface.
+
+Friction (Chen & Kobayashi): traction ``-m k (2/pi) arctan(|v_s|/u0) t`` on the
+relative slip velocity ``v_s``, ``k = sigma_bar/sqrt(3)``, lumped to nodes with
+the consistent boundary weight ``a_I`` (length per mm of depth, or ``2 pi r``
+area). Its potential ``m k a (2/pi) [|v_s| arctan(|v_s|/u0) - u0/2 ln(1 +
+v_s^2/u0^2)]`` makes the friction part of the Newton tangent exact.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from mpi4py import MPI
+
+__all__ = ["SymmetryPlane", "ContactManager"]
+
+
+@dataclass
+class SymmetryPlane:
+    """A frictionless bilateral plane ``(x - point) . normal = 0`` (mm).
+
+    Nodes on the plane at the start keep zero normal velocity for the whole run
+    (symmetry lines, the axis r = 0 in axisymmetry).
+    """
+
+    name: str
+    point: tuple
+    normal: tuple
+
+    def __post_init__(self):
+        n = np.asarray(self.normal, float)
+        if n.shape != (2,) or np.linalg.norm(n) == 0.0:
+            raise ValueError(f"normal of symmetry plane {self.name!r} must be a non-zero 2-vector")
+        self.normal = n / np.linalg.norm(n)
+        self.point = np.asarray(self.point, float)
+
+
+class ContactManager:
+    """Active sets, multipliers and the contact/friction kernels.
+
+    Args:
+        fe_mesh: :class:`dolfinx_efg.fe_mesh.FEMesh`.
+        dies: list of :class:`dolfinx_efg.dies.RigidDie`.
+        planes: list of :class:`SymmetryPlane`.
+        axisymmetric: (r, z) geometry.
+        tolerance: capture distance (mm): a boundary node closer to a die than
+            this is in contact.
+    """
+
+    def __init__(self, fe_mesh, dies, planes, axisymmetric, tolerance):
+        self.fe_mesh = fe_mesh
+        self.dies = list(dies)
+        self.planes = list(planes)
+        self.axisymmetric = axisymmetric
+        self.tolerance = float(tolerance)
+        n = fe_mesh.n_local
+        self.owned = np.arange(n) < fe_mesh.n_owned
+        x = fe_mesh.coordinates()
+        self.die_active = [np.zeros(n, bool) for _ in self.dies]
+        self.die_normal = [np.zeros((n, 2)) for _ in self.dies]
+        self.die_multiplier = [np.zeros(n) for _ in self.dies]
+        self.plane_nodes = []
+        for plane in self.planes:
+            on = np.abs((x - plane.point) @ plane.normal) < self.tolerance
+            if fe_mesh.comm.allreduce(int(np.count_nonzero(on & self.owned)), op=MPI.SUM) == 0:
+                raise ValueError(f"symmetry plane {plane.name!r} contains no node of the billet")
+            self.plane_nodes.append(on)
+        self.plane_multiplier = [np.zeros(n) for _ in self.planes]
+        self.kappa = np.zeros(n)
+        self.shear_yield = np.zeros(n)
+        self.friction_velocity = 1.0
+
+    # -- state -----------------------------------------------------------------
+    def state(self):
+        return ([a.copy() for a in self.die_active], [m.copy() for m in self.die_multiplier],
+                [m.copy() for m in self.plane_multiplier])
+
+    def restore(self, state):
+        active, multipliers, plane_multipliers = state
+        self.die_active = [a.copy() for a in active]
+        self.die_multiplier = [m.copy() for m in multipliers]
+        self.plane_multiplier = [m.copy() for m in plane_multipliers]
+
+    def set_penalty(self, alpha: float, x: np.ndarray, cell_size: float, factor: float):
+        """Nodal penalty kappa_I = factor * alpha * w_I (see module doc)."""
+        if self.axisymmetric:
+            weight = 2.0 * np.pi * np.maximum(x[:, 0], 0.5 * cell_size)
+        else:
+            weight = np.ones(len(x))
+        self.kappa = factor * alpha * weight
+
+    def capture(self, x: np.ndarray) -> np.ndarray:
+        """Make boundary nodes touching a die contact nodes; put penetrating ones on it.
+
+        Returns the corrected coordinates and updates die normals of active nodes.
+        """
+        boundary = self.fe_mesh.boundary_nodes
+        x = x.copy()
+        for k, die in enumerate(self.dies):
+            active = self.die_active[k]
+            candidates = np.flatnonzero(boundary | active)
+            gap, closest, normal = die.closest(x[candidates])
+            touching = gap < self.tolerance
+            new = candidates[touching & ~active[candidates]]
+            self.die_multiplier[k][new] = 0.0
+            active[candidates[touching]] = True
+            # Put every contact node on the die surface (corrects penetration of new
+            # contacts and the round-off drift of old ones along curved dies).
+            on = active[candidates]
+            x[candidates[on]] = closest[on]
+            self.die_normal[k][candidates[on]] = normal[on]
+        return x
+
+    def update_normals(self, x: np.ndarray):
+        """Die normals of the active nodes at configuration ``x`` (dies where they are)."""
+        for k, die in enumerate(self.dies):
+            idx = np.flatnonzero(self.die_active[k])
+            if idx.size:
+                self.die_normal[k][idx] = die.closest(x[idx])[2]
+
+    def set_friction_state(self, nodal_flow_stress: np.ndarray, friction_velocity: float):
+        """Shear yield k = sigma_bar / sqrt(3) at nodes (MPa) and u0 (mm/s) for this step."""
+        self.shear_yield = nodal_flow_stress / np.sqrt(3.0)
+        self.friction_velocity = float(friction_velocity)
+
+    def boundary_weights(self, x: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """Consistent nodal weight of the contact boundary: int N_I w ds (mm or mm^2)."""
+        edges = self.fe_mesh.boundary_edges
+        both = active[edges[:, 0]] & active[edges[:, 1]] & self.fe_mesh.boundary_edge_owned
+        e = edges[both]
+        length = np.linalg.norm(x[e[:, 1]] - x[e[:, 0]], axis=1)
+        weights = np.zeros(len(x))
+        if self.axisymmetric:
+            r0, r1 = x[e[:, 0], 0], x[e[:, 1], 0]
+            np.add.at(weights, e[:, 0], 2.0 * np.pi * length * (2.0 * r0 + r1) / 6.0)
+            np.add.at(weights, e[:, 1], 2.0 * np.pi * length * (r0 + 2.0 * r1) / 6.0)
+        else:
+            np.add.at(weights, e.ravel(), np.repeat(0.5 * length, 2))
+        return self.fe_mesh.sum_to_owners(weights)
+
+    def refresh_active_ghosts(self):
+        """Owners decide contact (release); copy their decision to ghosts."""
+        for k in range(len(self.dies)):
+            self.die_active[k] = self.fe_mesh.owner_values(self.die_active[k].astype(float)) > 0.5
+
+    # -- kernels ---------------------------------------------------------------
+    def prepare(self, x: np.ndarray):
+        """Friction coefficients c = m k a 2/pi of the active nodes at configuration ``x``.
+
+        Collective; call after the active sets or the configuration change.
+        """
+        self._friction = []
+        for k, die in enumerate(self.dies):
+            if die.friction > 0.0:
+                weights = self.boundary_weights(x, self.die_active[k])
+                self._friction.append(die.friction * self.shear_yield * weights * 2.0 / np.pi)
+            else:
+                self._friction.append(None)
+
+    def _terms(self):
+        """(nodes, normals, die velocity, multipliers, friction coefficients) per constraint set."""
+        for k, die in enumerate(self.dies):
+            idx = np.flatnonzero(self.die_active[k] & self.owned)
+            friction = None if self._friction[k] is None else self._friction[k][idx]
+            yield idx, self.die_normal[k][idx], die.velocity, self.die_multiplier[k], friction
+        for p, plane in enumerate(self.planes):
+            idx = np.flatnonzero(self.plane_nodes[p] & self.owned)
+            yield idx, np.broadcast_to(plane.normal, (idx.size, 2)), np.zeros(2), \
+                self.plane_multiplier[p], None
+
+    def contributions(self, u_nodes: np.ndarray, need_matrix=True):
+        """Energy, residual and tangent blocks of all constraints and friction.
+
+        Uses the state of the last :meth:`prepare`.
+
+        Args:
+            u_nodes: (n_local, 2) nodal velocities (mm/s).
+        Returns:
+            (energy on this rank, [(blocks, residual (n, 2))], [(blocks, tangent (n, 2, 2))]).
+        """
+        energy = 0.0
+        residuals, tangents = [], []
+        u0 = self.friction_velocity
+        for idx, normal, velocity, multiplier, friction in self._terms():
+            if idx.size == 0:
+                continue
+            rel = u_nodes[idx] - velocity
+            gap_rate = np.einsum("ij,ij->i", rel, normal)
+            kappa, lam = self.kappa[idx], multiplier[idx]
+            energy += np.sum(0.5 * kappa * gap_rate ** 2 + lam * gap_rate)
+            force = (kappa * gap_rate + lam)[:, None] * normal
+            stiff = kappa[:, None, None] * normal[:, :, None] * normal[:, None, :]
+            if friction is not None:
+                tangent = np.stack([-normal[:, 1], normal[:, 0]], axis=1)
+                slip = np.einsum("ij,ij->i", rel, tangent)
+                ratio = slip / u0
+                energy += np.sum(friction * (np.abs(slip) * np.arctan(np.abs(ratio))
+                                             - 0.5 * u0 * np.log1p(ratio ** 2)))
+                force += (friction * np.arctan(ratio))[:, None] * tangent
+                stiff += (friction * u0 / (u0 ** 2 + slip ** 2))[:, None, None] * \
+                    tangent[:, :, None] * tangent[:, None, :]
+            blocks = idx[:, None].astype(np.int32)
+            residuals.append((blocks, force))
+            if need_matrix:
+                tangents.append((blocks, stiff))
+        return energy, residuals, tangents
+
+    def update_multipliers(self, u_nodes: np.ndarray) -> float:
+        """Augmented-Lagrangian update; returns max |g| over owned constrained nodes (mm/s)."""
+        worst = 0.0
+        for idx, normal, velocity, multiplier, _ in self._terms():
+            if idx.size == 0:
+                continue
+            gap_rate = np.einsum("ij,ij->i", u_nodes[idx] - velocity, normal)
+            multiplier[idx] += self.kappa[idx] * gap_rate
+            worst = max(worst, float(np.max(np.abs(gap_rate))))
+        return self.fe_mesh.comm.allreduce(worst, op=MPI.MAX)
+
+    def constraint_violation(self, u_nodes: np.ndarray) -> float:
+        """max |g| (mm/s) over all constrained nodes, all ranks."""
+        worst = 0.0
+        for idx, normal, velocity, _, _ in self._terms():
+            if idx.size:
+                g = np.einsum("ij,ij->i", u_nodes[idx] - velocity, normal)
+                worst = max(worst, float(np.max(np.abs(g))))
+        return self.fe_mesh.comm.allreduce(worst, op=MPI.MAX)
+
+    def release_tensile(self, reactions: np.ndarray) -> int:
+        """Release owned contact nodes pulled by the die; returns the global count.
+
+        Args:
+            reactions: (n_local, 2) force of the dies on the billet at nodes (N/mm or N).
+        """
+        released = 0
+        for k in range(len(self.dies)):
+            idx = np.flatnonzero(self.die_active[k] & self.owned)
+            if idx.size == 0:
+                continue
+            pressure = np.einsum("ij,ij->i", reactions[idx], self.die_normal[k][idx])
+            scale = np.max(np.abs(pressure)) if pressure.size else 0.0
+            tensile = idx[pressure < -1e-6 * scale]
+            self.die_active[k][tensile] = False
+            self.die_multiplier[k][tensile] = 0.0
+            released += tensile.size
+        released = self.fe_mesh.comm.allreduce(released, op=MPI.SUM)
+        if released:
+            self.refresh_active_ghosts()
+        return released
+
+    def die_forces(self, reactions: np.ndarray) -> list:
+        """Total force (2-vector) of each die on the billet, summed over ranks."""
+        forces = []
+        for k in range(len(self.dies)):
+            idx = np.flatnonzero(self.die_active[k] & self.owned)
+            local = reactions[idx].sum(axis=0) if idx.size else np.zeros(2)
+            forces.append(self.fe_mesh.comm.allreduce(local, op=MPI.SUM))
+        return forces
+
+    def active_counts(self) -> list:
+        return [self.fe_mesh.comm.allreduce(int(np.count_nonzero(a & self.owned)), op=MPI.SUM)
+                for a in self.die_active]

@@ -1,0 +1,177 @@
+"""Rigid dies described by profiles of line segments and circular arcs.
+
+A profile is an open chain traversed so that the billet lies on its *left*:
+the die-surface normal ``n`` used everywhere is the left normal of the
+direction of travel and points from the die into the workpiece. The signed
+distance of a point is positive outside the die (in the workpiece side) and
+negative when the point has penetrated the die.
+
+Example, the flat top die of upsetting at height ``h``, moving down at 1 mm/s::
+
+    RigidDie("top", [Segment((1e3, h), (-1e3, h))], velocity=(0.0, -1.0))
+
+and a punch with 5 mm fillets (traversed right wall -> fillet -> face ->
+fillet -> left wall, arcs clockwise, so their normals point away from the
+arc centres)::
+
+    [Segment((35, h + 50), (35, h + 5)), Arc((30, h + 5), 5, 0, -90),
+     Segment((30, h), (10, h)), Arc((10, h + 5), 5, -90, -180),
+     Segment((5, h + 5), (5, h + 50))]
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["Segment", "Arc", "RigidDie", "flat_die"]
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Straight part of a die profile from ``start`` to ``end`` (mm)."""
+
+    start: tuple
+    end: tuple
+
+    def closest(self, points):
+        """Closest points, left normals and parameter clamping flags."""
+        a = np.asarray(self.start, float)
+        d = np.asarray(self.end, float) - a
+        length2 = d @ d
+        if length2 <= 0.0:
+            raise ValueError(f"die segment {self} has zero length")
+        s = np.clip(((points - a) @ d) / length2, 0.0, 1.0)
+        closest = a + s[:, None] * d
+        normal = np.array([-d[1], d[0]]) / np.sqrt(length2)
+        return closest, np.broadcast_to(normal, closest.shape)
+
+    def end_points(self):
+        return np.asarray(self.start, float), np.asarray(self.end, float)
+
+
+@dataclass(frozen=True)
+class Arc:
+    """Circular part of a die profile (a fillet).
+
+    Args:
+        centre: arc centre (mm).
+        radius: fillet radius (mm), > 0.
+        start_deg: angle of the first point, degrees from +x.
+        end_deg: angle of the last point; ``end_deg < start_deg`` is a
+            clockwise arc (normal away from the centre), otherwise
+            counter-clockwise (normal towards the centre).
+    """
+
+    centre: tuple
+    radius: float
+    start_deg: float
+    end_deg: float
+
+    def __post_init__(self):
+        if not np.isfinite(self.radius) or self.radius <= 0.0:
+            raise ValueError(f"fillet radius must be > 0 mm, got {self.radius!r}")
+        if self.start_deg == self.end_deg:
+            raise ValueError("an arc needs start_deg != end_deg")
+
+    def closest(self, points):
+        c = np.asarray(self.centre, float)
+        t0, t1 = np.radians(self.start_deg), np.radians(self.end_deg)
+        sweep = t1 - t0
+        rel = points - c
+        theta = np.arctan2(rel[:, 1], rel[:, 0])
+        # Angle along the sweep direction measured from the start, in [0, 2 pi).
+        along = np.mod((theta - t0) * np.sign(sweep), 2.0 * np.pi)
+        span = abs(sweep)
+        # Outside the arc's span: clamp to the nearer end point (measured on the circle).
+        beyond = along > span
+        to_end = along - span
+        to_start = 2.0 * np.pi - along
+        along = np.where(beyond, np.where(to_end < to_start, span, 0.0), along)
+        angle = t0 + np.sign(sweep) * along
+        radial = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        closest = c + self.radius * radial
+        # Clockwise: the left normal of travel is the outward radial direction.
+        normal = radial if sweep < 0 else -radial
+        return closest, normal
+
+    def end_points(self):
+        c = np.asarray(self.centre, float)
+        t = np.radians([self.start_deg, self.end_deg])
+        return c + self.radius * np.array([np.cos(t[0]), np.sin(t[0])]), \
+            c + self.radius * np.array([np.cos(t[1]), np.sin(t[1])])
+
+
+@dataclass
+class RigidDie:
+    """A rigid die: a profile moving with a constant velocity.
+
+    Args:
+        name: label used in messages and outputs.
+        profile: chain of :class:`Segment` / :class:`Arc` in the initial position (mm).
+        velocity: die velocity (mm/s).
+        friction: constant shear friction factor m in [0, 1] on this die.
+    """
+
+    name: str
+    profile: Sequence
+    velocity: tuple = (0.0, 0.0)
+    friction: float = 0.0
+    displacement: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+    def __post_init__(self):
+        if len(self.profile) == 0:
+            raise ValueError(f"die {self.name!r} has an empty profile")
+        if not (0.0 <= self.friction <= 1.0):
+            raise ValueError(f"friction factor m of die {self.name!r} must be in [0, 1], got {self.friction!r}")
+        self.velocity = np.asarray(self.velocity, dtype=float)
+        if self.velocity.shape != (2,) or not np.all(np.isfinite(self.velocity)):
+            raise ValueError(f"velocity of die {self.name!r} must be two finite numbers (mm/s)")
+        self.displacement = np.asarray(self.displacement, dtype=float).copy()
+        for first, second in zip(self.profile[:-1], self.profile[1:]):
+            if np.linalg.norm(first.end_points()[1] - second.end_points()[0]) > 1e-9:
+                raise ValueError(f"profile of die {self.name!r} is not a connected chain at "
+                                 f"{first.end_points()[1]}")
+
+    @property
+    def moving(self) -> bool:
+        return bool(np.any(self.velocity != 0.0))
+
+    def closest(self, points: np.ndarray, displacement=None):
+        """Signed distance (mm), closest points and die normals for ``points`` (n, 2).
+
+        Args:
+            displacement: die displacement from its initial position (mm);
+                defaults to the die's current displacement.
+        """
+        shift = self.displacement if displacement is None else np.asarray(displacement, float)
+        local = np.asarray(points, float).reshape(-1, 2) - shift
+        best_dist = np.full(len(local), np.inf)
+        best_point = np.zeros_like(local)
+        best_normal = np.zeros_like(local)
+        for part in self.profile:
+            point, normal = part.closest(local)
+            dist = np.linalg.norm(local - point, axis=1)
+            better = dist < best_dist
+            best_dist[better] = dist[better]
+            best_point[better] = point[better]
+            best_normal[better] = normal[better]
+        signed = np.einsum("ij,ij->i", local - best_point, best_normal)
+        return signed, best_point + shift, best_normal
+
+    def signed_distance(self, points, displacement=None):
+        """Signed distance (mm) of ``points`` to the die, negative inside."""
+        return self.closest(points, displacement)[0]
+
+
+def flat_die(name: str, height: float, facing: str, velocity=(0.0, 0.0), friction=0.0,
+             half_width: float = 1e4) -> RigidDie:
+    """A flat die at ``y = height`` facing ``"up"`` (bottom die) or ``"down"`` (top die)."""
+    if facing == "down":
+        profile = [Segment((half_width, height), (-half_width, height))]
+    elif facing == "up":
+        profile = [Segment((-half_width, height), (half_width, height))]
+    else:
+        raise ValueError(f"facing must be 'up' or 'down', got {facing!r}")
+    return RigidDie(name, profile, velocity, friction)

@@ -1,0 +1,314 @@
+"""Moving least squares (MLS) shape functions for the element-free Galerkin domain.
+
+Implements the EFG approximation of Liu, Dong & Li (2009), eq. 6-16:
+
+    u^h(x) = Phi(x) u,   Phi(x) = p^T(x) A^-1(x) B(x)             (eq. 6-7)
+    A(x) = P^T W(x) P,   B(x) = P^T W(x)                           (eq. 9-10)
+
+with the linear basis p = [1, x, y]^T (eq. 13), the cubic spline weight
+w_I(r) (eq. 14) of the normalised distance r = |x - x_I| / R_I (eq. 15), and
+the nodal support size R_I = alpha_scale * R_IJ chosen from the local node
+arrangement (eq. 16, see :func:`support_radii`).
+
+All lengths are in mm (any consistent unit works; nothing is unit-specific).
+For axisymmetric problems pass (r, z) coordinates in place of (x, y): the
+approximation is the same, the 1/r hoop-strain term belongs to the B-matrix
+(paper eq. 27), not to the shape functions.
+
+Everything is vectorised over evaluation points: point-node pairs come from
+one k-d tree query, the 3x3 moment matrices of all points are summed at once
+and solved as one batched ``np.linalg.solve``. For conditioning the basis is
+centred at each evaluation point and scaled by the local support size, which
+leaves phi unchanged (a fixed affine change of a complete linear basis).
+A singular or badly conditioned A(x) raises :class:`SingularMomentMatrixError`
+instead of returning NaN.
+"""
+
+import numpy as np
+import scipy.sparse
+from scipy.spatial import cKDTree
+
+__all__ = ["DEFAULT_RCOND_THRESHOLD", "SingularMomentMatrixError", "cubic_spline_weight",
+           "support_radii", "shape_functions"]
+
+#: Default threshold on the reciprocal 1-norm condition number of the
+#: shifted-and-scaled moment matrix A(x); at or below it A(x) counts as singular.
+#: Well-posed supports give about 1e-3..1e-1; 1e-10 only rejects A(x) whose
+#: solution would have lost most of its 16 significant digits.
+DEFAULT_RCOND_THRESHOLD = 1e-10
+
+# Eq. 16 accepts neighbours at 75-105 degrees, i.e. |cos(angle)| <= cos(75 deg).
+# The small slack keeps configurations exactly on the bound from being lost
+# to round-off in the cosine.
+_COS_75_DEG = np.cos(np.deg2rad(75.0)) + 1e-12
+
+
+class SingularMomentMatrixError(ValueError):
+    """The MLS moment matrix A(x) (eq. 9) is singular or badly conditioned.
+
+    Happens when fewer than three nodes, or only collinear nodes, have a
+    support covering an evaluation point. Attributes: ``point_index``,
+    ``point`` (coordinates, mm), ``n_covering_nodes``, ``rcond``.
+    """
+
+    def __init__(self, message, point_index, point, n_covering_nodes, rcond):
+        super().__init__(message)
+        self.point_index = point_index
+        self.point = point
+        self.n_covering_nodes = n_covering_nodes
+        self.rcond = rcond
+
+
+def _as_coordinates(array, name, min_rows=0):
+    """Return ``array`` as a float (n, 2) array or raise ValueError naming it."""
+    try:
+        coords = np.asarray(array, dtype=float)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name} must be a numeric (n, 2) array: {error}") from None
+    if coords.ndim != 2 or coords.shape[1] != 2:
+        raise ValueError(f"{name} must have shape (n, 2), got shape {coords.shape}")
+    if coords.shape[0] < min_rows:
+        raise ValueError(f"{name} must contain at least {min_rows} points for a "
+                         f"linear basis, got {coords.shape[0]}")
+    if not np.all(np.isfinite(coords)):
+        raise ValueError(f"{name} contains non-finite (NaN or inf) coordinates")
+    return coords
+
+
+def _is_real(value):
+    """True for a real scalar (Python or numpy number, not bool or string)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
+def _check_no_duplicates(nearest_other_distance, name):
+    """Raise ValueError if any node coincides with another one."""
+    duplicates = np.flatnonzero(nearest_other_distance == 0.0)
+    if duplicates.size:
+        raise ValueError(f"{name} contains duplicate nodes (e.g. node {duplicates[0]}); "
+                         "coincident nodes make the EFG system singular")
+
+
+def cubic_spline_weight(r):
+    """Cubic spline weight function of paper eq. 14 and its derivative.
+
+    Args:
+        r: Normalised distance(s) |x - x_I| / R_I (eq. 15), dimensionless, >= 0.
+
+    Returns:
+        Tuple ``(w, dw_dr)`` of arrays shaped like ``r``; both are zero for r > 1.
+    """
+    r = np.asarray(r, dtype=float)
+    inner = r <= 0.5
+    outer = (r > 0.5) & (r <= 1.0)
+    w = np.where(inner, 2.0 / 3.0 - 4.0 * r**2 + 4.0 * r**3,
+                 np.where(outer, 4.0 / 3.0 - 4.0 * r + 4.0 * r**2 - 4.0 / 3.0 * r**3, 0.0))
+    dw_dr = np.where(inner, -8.0 * r + 12.0 * r**2,
+                     np.where(outer, -4.0 + 8.0 * r - 4.0 * r**2, 0.0))
+    return w, dw_dr
+
+
+def support_radii(nodes, alpha_scale, n_neighbours=8):
+    """Nodal support sizes R_I by the neighbour-angle rule of paper eq. 16.
+
+    For each node I the ``n_neighbours`` nearest other nodes are sorted by
+    distance. The first of them (after the nearest, N_1) whose direction from
+    I makes an angle of 75-105 degrees (inclusive) with the direction I->N_1
+    defines R_IJ, and R_I = alpha_scale * R_IJ. On a regular grid of spacing
+    h this gives R_I = alpha_scale * h at interior, edge and corner nodes.
+
+    Fallback: if no listed neighbour lies in the 75-105 degree range (e.g.
+    collinear nodes), R_IJ is the distance to the farthest of the
+    ``n_neighbours`` nearest nodes. If there are fewer than ``n_neighbours``
+    other nodes, all of them are used. Ties in distance are broken in k-d
+    tree order.
+
+    Works unchanged with axisymmetric (r, z) coordinates.
+
+    Args:
+        nodes: (N, 2) node coordinates in mm, N >= 3, finite, no duplicates.
+        alpha_scale: Positive scaling factor alpha_scale of eq. 16 (typically 1.5-3).
+        n_neighbours: Length m >= 2 of the sorted neighbour list.
+
+    Returns:
+        (N,) array of support radii R_I in mm.
+
+    Raises:
+        ValueError: On invalid ``nodes``, ``alpha_scale`` or ``n_neighbours``.
+    """
+    nodes = _as_coordinates(nodes, "nodes", min_rows=3)
+    if not (_is_real(alpha_scale) and np.isfinite(alpha_scale) and alpha_scale > 0):
+        raise ValueError(f"alpha_scale must be a positive finite number, got {alpha_scale!r}")
+    if not (_is_real(n_neighbours) and np.isfinite(n_neighbours)
+            and n_neighbours == int(n_neighbours) and n_neighbours >= 2):
+        raise ValueError(f"n_neighbours must be an integer >= 2, got {n_neighbours!r}")
+    n_listed = min(int(n_neighbours), nodes.shape[0] - 1)
+
+    # k = n_listed + 1 because each node is its own nearest neighbour (column 0).
+    distances, neighbour_ids = cKDTree(nodes).query(nodes, k=n_listed + 1)
+    _check_no_duplicates(distances[:, 1], "nodes")
+
+    offsets = nodes[neighbour_ids[:, 1:]] - nodes[:, None, :]      # (N, m, 2)
+    to_nearest = offsets[:, :1, :]
+    cosines = (np.sum(offsets[:, 1:] * to_nearest, axis=2)
+               / (distances[:, 2:] * distances[:, 1:2]))
+    in_range = np.abs(cosines) <= _COS_75_DEG                       # (N, m-1)
+    has_match = in_range.any(axis=1)
+    first_match = np.argmax(in_range, axis=1) + 2   # column in `distances`
+    rows = np.arange(nodes.shape[0])
+    r_ij = np.where(has_match, distances[rows, first_match], distances[:, -1])
+    return alpha_scale * r_ij
+
+
+def _rcond_1norm(a_mat):
+    """Reciprocal 1-norm condition numbers of a stack (M, 3, 3) of symmetric matrices.
+
+    Uses the closed-form adjugate, 1 / (||A||_1 ||A^-1||_1) = |det A| /
+    (||A||_1 ||adj A||_1), so exactly singular matrices give 0 instead of an
+    exception. Round-off is of order machine epsilon (absolute), so values
+    near thresholds such as 1e-10 are reliable.
+    """
+    a00, a01, a02 = a_mat[:, 0, 0], a_mat[:, 0, 1], a_mat[:, 0, 2]
+    a11, a12, a22 = a_mat[:, 1, 1], a_mat[:, 1, 2], a_mat[:, 2, 2]
+    c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    # Column sums of |A| and |adj A| (both symmetric); the 1-norm is the largest.
+    norm_a = np.maximum.reduce([abs(a00) + abs(a01) + abs(a02), abs(a01) + abs(a11) + abs(a12),
+                                abs(a02) + abs(a12) + abs(a22)])
+    norm_adj = np.maximum.reduce([abs(c00) + abs(c01) + abs(c02), abs(c01) + abs(c11) + abs(c12),
+                                  abs(c02) + abs(c12) + abs(c22)])
+    denominator = norm_a * norm_adj
+    return np.where(denominator > 0, abs(det) / np.where(denominator > 0, denominator, 1.0), 0.0)
+
+
+def shape_functions(nodes, radii, points, rcond_threshold=DEFAULT_RCOND_THRESHOLD):
+    """MLS shape functions phi_I(x) (eq. 7) and their x, y derivatives.
+
+    The basis is evaluated shifted to the evaluation point and scaled by the
+    mean support radius s of the covering nodes, p_hat(x_I) = [1, (x_I - x)/s,
+    (y_I - y)/s]. This is a fixed affine change of the linear basis, so phi is
+    identical to eq. 7 while A(x) stays well scaled far from the origin.
+    Derivatives use the standard MLS formula
+    phi_,x = p_,x^T A^-1 B + p^T (A^-1)_,x B + p^T A^-1 B_,x with
+    (A^-1)_,x = -A^-1 A_,x A^-1, evaluated as gamma = A^-1 p,
+    gamma_,x = A^-1 (p_,x - A_,x gamma).
+
+    Works unchanged with axisymmetric (r, z) coordinates (then dphi_dx is d/dr).
+
+    Args:
+        nodes: (N, 2) node coordinates x_I in mm, N >= 3, finite, no duplicates.
+        radii: (N,) support radii R_I in mm (see :func:`support_radii`), > 0.
+        points: (M, 2) evaluation point coordinates in mm, finite.
+        rcond_threshold: A(x) counts as singular when the reciprocal 1-norm
+            condition number of the shifted-and-scaled A(x) is at or below
+            this (default 1e-10; must be in [0, 1)). Fewer than 3 covering
+            nodes always count as singular.
+
+    Returns:
+        Tuple ``(phi, dphi_dx, dphi_dy)`` of ``scipy.sparse.csr_matrix`` with
+        shape (M, N) and sorted indices; entry (i, I) is stored only if
+        |points[i] - nodes[I]| < R_I. Derivatives are in 1/mm.
+
+    Raises:
+        ValueError: On invalid ``nodes``, ``radii``, ``points`` or
+            ``rcond_threshold``.
+        SingularMomentMatrixError: If A(x) is singular or badly conditioned
+            at any point (fewer than 3 or only collinear covering nodes).
+    """
+    nodes = _as_coordinates(nodes, "nodes", min_rows=3)
+    points = _as_coordinates(points, "points")
+    radii = np.asarray(radii, dtype=float)
+    n_nodes, n_points = nodes.shape[0], points.shape[0]
+    if radii.shape != (n_nodes,):
+        raise ValueError(f"radii must have shape ({n_nodes},) to match nodes, got {radii.shape}")
+    if not np.all(np.isfinite(radii) & (radii > 0)):
+        raise ValueError("radii must be positive and finite")
+    if not (_is_real(rcond_threshold) and 0 <= rcond_threshold < 1):
+        raise ValueError(f"rcond_threshold must lie in [0, 1), got {rcond_threshold!r}")
+    node_tree = cKDTree(nodes)
+    _check_no_duplicates(node_tree.query(nodes, k=2)[0][:, 1], "nodes")
+
+    # Candidate pairs within the largest radius, then the exact per-node test.
+    # Pair quantities are kept as separate 1-D arrays: numpy is much faster on
+    # long contiguous vectors than on (P, 3)-shaped arrays with tiny inner axes.
+    pairs = cKDTree(points).sparse_distance_matrix(node_tree, radii.max(), output_type="ndarray")
+    point_ids, node_ids = pairs["i"], pairs["j"]
+    dx = np.take(nodes[:, 0], node_ids) - np.take(points[:, 0], point_ids)  # x_I - x, mm
+    dy = np.take(nodes[:, 1], node_ids) - np.take(points[:, 1], point_ids)
+    distance = np.sqrt(dx * dx + dy * dy)
+    inside = distance < np.take(radii, node_ids)     # weight is zero at r >= 1
+    # Row-major (point, node) order lets the CSR matrices be built directly.
+    order = np.flatnonzero(inside)
+    order = order[np.argsort(point_ids[order] * n_nodes + node_ids[order])]
+    point_ids, node_ids = point_ids[order], node_ids[order]
+    dx, dy, distance = dx[order], dy[order], distance[order]
+
+    node_radius = np.take(radii, node_ids)
+    w, dw_dr = cubic_spline_weight(distance / node_radius)
+    # dr/dx = (x - x_I) / (|x - x_I| R_I); dw/dr = 0 at r = 0, so the 0/0 there is 0.
+    dw_dr_over_d = dw_dr / (np.where(distance > 0, distance, 1.0) * node_radius)
+    dw_dx, dw_dy = -dx * dw_dr_over_d, -dy * dw_dr_over_d
+
+    n_covering = np.bincount(point_ids, minlength=n_points)
+    indptr = np.concatenate(([0], np.cumsum(n_covering)))
+    covered = n_covering > 0
+
+    def sum_per_point(values):
+        """Sum a per-pair 1-D array over each point's (contiguous) pairs -> (M,)."""
+        totals = np.zeros(n_points)
+        # reduceat over non-empty segments only (an empty one would return a stray value).
+        if values.size:
+            totals[covered] = np.add.reduceat(values, indptr[:-1][covered])
+        return totals
+
+    # Mean covering radius s scales the basis so that A(x) entries are O(1).
+    scale = np.ones(n_points)
+    scale[covered] = sum_per_point(node_radius)[covered] / n_covering[covered]
+    pair_scale = np.take(scale, point_ids)
+    qx, qy = dx / pair_scale, dy / pair_scale        # p_hat(x_I) = [1, qx, qy]
+
+    # A, dA/dx, dA/dy (eq. 9) from the 6 distinct entries of symmetric p_hat p_hat^T.
+    products = {(0, 0): None, (0, 1): qx, (0, 2): qy, (1, 1): qx * qx, (1, 2): qx * qy,
+                (2, 2): qy * qy}
+    moments = np.empty((3, n_points, 3, 3))          # [A, dA/dx, dA/dy]
+    for k, weight in enumerate((w, dw_dx, dw_dy)):
+        for (i, j), product in products.items():
+            moments[k, :, i, j] = moments[k, :, j, i] = sum_per_point(
+                weight if product is None else weight * product)
+    a_mat, da_dx, da_dy = moments
+
+    rcond = _rcond_1norm(a_mat)
+    # "not >" rather than "<" so that rcond_threshold=0 still rejects exactly singular A.
+    bad = (n_covering < 3) | ~(rcond > rcond_threshold)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise SingularMomentMatrixError(
+            f"MLS moment matrix A(x) is singular or badly conditioned at point {i} "
+            f"({points[i, 0]:.6g}, {points[i, 1]:.6g}) mm: covered by {n_covering[i]} node "
+            f"support(s), rcond = {rcond[i]:.3g} <= {rcond_threshold:g} "
+            f"({int(bad.sum())} of {n_points} points affected). A linear basis needs at least "
+            "3 non-collinear covering nodes: increase alpha_scale (larger supports) "
+            "or add nodes.", i, points[i].copy(), int(n_covering[i]), float(rcond[i]))
+
+    # One batched LU solve gives A^-1; p_hat(x) = e1, so gamma = A^-1 e1.
+    a_inv = np.linalg.solve(a_mat, np.broadcast_to(np.eye(3), a_mat.shape))
+    gamma = a_inv[:, :, 0]                           # (M, 3)
+    dp_hat = np.zeros((n_points, 3, 2))              # d p_hat/dx = [0, 1/s, 0], d/dy = [0, 0, 1/s]
+    dp_hat[:, 1, 0] = dp_hat[:, 2, 1] = 1.0 / scale
+    da_gamma = np.stack((np.einsum("mij,mj->mi", da_dx, gamma),
+                         np.einsum("mij,mj->mi", da_dy, gamma)), axis=2)
+    dgamma = a_inv @ (dp_hat - da_gamma)             # (M, 3, 2): d gamma/d(x, y)
+
+    def p_hat_dot(per_point_vector):
+        """p_hat(x_I) . v(x) for every pair, v given as (M, 3)."""
+        v0, v1, v2 = (np.take(np.ascontiguousarray(per_point_vector[:, k]), point_ids)
+                      for k in range(3))
+        return v0 + qx * v1 + qy * v2
+
+    p_gamma = p_hat_dot(gamma)
+    phi = w * p_gamma
+    dphi_dx = dw_dx * p_gamma + w * p_hat_dot(dgamma[:, :, 0])
+    dphi_dy = dw_dy * p_gamma + w * p_hat_dot(dgamma[:, :, 1])
+
+    return tuple(scipy.sparse.csr_matrix((values, node_ids, indptr), shape=(n_points, n_nodes))
+                 for values in (phi, dphi_dx, dphi_dy))

@@ -1,0 +1,237 @@
+"""One PETSc system for the DOLFINx FE dofs plus extra (meshless) dofs.
+
+Layout (per MPI rank), in the style of DOLFINx's block matrices:
+
+* global numbering ``[FE owned | extra owned]`` rank after rank;
+* local numbering ``[FE owned, FE ghost, extra owned, extra ghost]``.
+
+Every unknown is a node (block) with two velocity components; a *combined local
+block index* is ``i`` for the DOLFINx dof block ``i`` (owned or ghost) and
+``n_fe_local + j`` for the extra node ``j``. Custom kernels (EFG cells,
+interface elements, node-to-die contact) add dense element matrices over such
+block lists with :meth:`CoupledSystem.add_matrix_entries`; DOLFINx assembles the
+FE cells straight into the FE block through ``getLocalSubMatrix``. The sparsity
+is the DOLFINx form's pattern plus every extra coupling declared before
+:meth:`CoupledSystem.finalize` (exact preallocation; PETSc's new-nonzero error
+stays on, so a missing coupling is an error, never a silent malloc).
+
+Lifecycle (as dolfinx_mpc): build, declare couplings, ``finalize()``, then
+``create_matrix``/``create_vector`` and assemble many times. All DOLFINx C++
+calls of the package live in this module and in :mod:`dolfinx_efg.fe_mesh`.
+"""
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import dolfinx
+import dolfinx.cpp as _cpp
+
+__all__ = ["CoupledSystem"]
+
+BS = 2  # velocity components per node
+
+
+class CoupledSystem:
+    """PETSc matrix/vector layout ``[DOLFINx FE dofs | extra dofs]``.
+
+    Args:
+        V: the DOLFINx vector P1 space of the retained FE region (block size 2).
+    """
+
+    def __init__(self, V):
+        if V.dofmap.index_map_bs != BS:
+            raise ValueError("CoupledSystem needs a vector space with block size 2")
+        self.V = V
+        self.comm = V.mesh.comm
+        self.fe_map = V.dofmap.index_map
+        self.n_fe_owned = self.fe_map.size_local
+        self.n_fe_local = self.n_fe_owned + self.fe_map.num_ghosts
+        self._extra = (0, np.zeros(0, np.int64), np.zeros(0, np.int32))
+        self._couplings = []
+        self._finalized = False
+
+    # -- set-up ---------------------------------------------------------------
+    def set_extra_nodes(self, n_owned: int, ghosts=None, ghost_owners=None):
+        """Declare the extra (meshless) nodes of this rank.
+
+        Args:
+            n_owned: number of extra nodes owned by this rank.
+            ghosts: global extra-node indices (in the extra numbering, rank after
+                rank) that this rank touches but does not own.
+            ghost_owners: owning rank of each ghost.
+        """
+        self._check_open()
+        ghosts = np.zeros(0, np.int64) if ghosts is None else np.asarray(ghosts, np.int64)
+        owners = np.zeros(0, np.int32) if ghost_owners is None else np.asarray(ghost_owners, np.int32)
+        if n_owned < 0 or ghosts.shape != owners.shape:
+            raise ValueError("set_extra_nodes: n_owned must be >= 0 and ghosts/ghost_owners match")
+        self._extra = (int(n_owned), ghosts, owners)
+
+    def add_couplings(self, blocks: np.ndarray):
+        """Declare that all combined local blocks in each row of ``blocks`` couple.
+
+        Args:
+            blocks: (n_elements, k) combined local block indices (np.int32).
+        """
+        self._check_open()
+        blocks = np.asarray(blocks, dtype=np.int32)
+        if blocks.ndim != 2:
+            raise ValueError("blocks must be a 2-D array (n_elements, k)")
+        if blocks.size:
+            self._couplings.append(blocks)
+
+    def _check_open(self):
+        if self._finalized:
+            raise RuntimeError("CoupledSystem is finalized; create a new one to change the layout")
+
+    def finalize(self, jacobian_form):
+        """Build index maps, the combined sparsity pattern and the local-to-global map.
+
+        Args:
+            jacobian_form: a compiled DOLFINx bilinear form on V x V whose
+                cell pattern covers the FE block.
+        """
+        self._check_open()
+        comm = self.comm
+        n_ex_owned, ex_ghosts, ex_owners = self._extra
+        self.extra_map = _cpp.common.IndexMap(comm, n_ex_owned, ex_ghosts, ex_owners)
+        self.n_extra_owned = n_ex_owned
+        self.n_extra_local = n_ex_owned + ex_ghosts.size
+        self.n_local = self.n_fe_local + self.n_extra_local
+
+        p00 = dolfinx.fem.create_sparsity_pattern(jacobian_form)
+        p01 = _cpp.la.SparsityPattern(comm, [self.fe_map, self.extra_map], [BS, BS])
+        p10 = _cpp.la.SparsityPattern(comm, [self.extra_map, self.fe_map], [BS, BS])
+        p11 = _cpp.la.SparsityPattern(comm, [self.extra_map, self.extra_map], [BS, BS])
+        blocks = (p00, p01), (p10, p11)
+        nfe = self.n_fe_local
+        for element_blocks in self._couplings:
+            k = element_blocks.shape[1]
+            rows = np.repeat(element_blocks, k, axis=1).ravel()
+            cols = np.tile(element_blocks, (1, k)).ravel()
+            if rows.size and (rows.min() < 0 or rows.max() >= self.n_local):
+                raise IndexError("coupling block index outside the local [FE | extra] range")
+            for a, row_in in enumerate((rows < nfe, rows >= nfe)):
+                for b, col_in in enumerate((cols < nfe, cols >= nfe)):
+                    sel = row_in & col_in
+                    if np.any(sel):
+                        blocks[a][b].insert(rows[sel] - a * nfe, cols[sel] - b * nfe)
+        p11.insert_diagonal(np.arange(self.n_extra_local, dtype=np.int32))
+        maps = [(self.fe_map, BS), (self.extra_map, BS)]
+        self.pattern = _cpp.la.SparsityPattern(comm, [[p00, p01], [p10, p11]], [maps, maps],
+                                               [[BS, BS], [BS, BS]])
+        self.pattern.assemble()
+        self.lgmap = PETSc.LGMap().create(self._local_to_global(), bsize=1, comm=comm)
+        # Index sets of the FE and extra blocks in the combined local numbering.
+        self.is_fe = PETSc.IS().createStride(BS * nfe, 0, 1, comm=PETSc.COMM_SELF)
+        self.is_extra = PETSc.IS().createStride(BS * self.n_extra_local, BS * nfe, 1,
+                                                comm=PETSc.COMM_SELF)
+        self.fe_local_dofs = np.arange(BS * nfe, dtype=PETSc.IntType)
+        self._finalized = True
+
+    def _local_to_global(self) -> np.ndarray:
+        """Global dof of every combined local dof, order [FE own, FE ghost, ex own, ex ghost]."""
+        comm = self.comm
+        fe_own, ex_own = self.n_fe_owned, self.n_extra_owned
+        sizes = np.array(comm.allgather((fe_own, ex_own)), dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(sizes.sum(axis=1))])[:-1]  # node offsets
+        fe_start = np.concatenate([[0], np.cumsum(sizes[:, 0])])[:-1]
+        ex_start = np.concatenate([[0], np.cumsum(sizes[:, 1])])[:-1]
+        r = comm.rank
+
+        def ghost_nodes(imap_ghosts, owners, starts, shift):
+            return offsets[owners] + shift[owners] + (imap_ghosts - starts[owners])
+
+        zero = np.zeros(len(sizes), np.int64)
+        nodes = np.concatenate([
+            offsets[r] + np.arange(fe_own),
+            ghost_nodes(self.fe_map.ghosts.astype(np.int64), self.fe_map.owners, fe_start, zero),
+            offsets[r] + fe_own + np.arange(ex_own),
+            ghost_nodes(self._extra[1], self._extra[2], ex_start, sizes[:, 0]),
+        ]).astype(np.int64)
+        dofs = (BS * nodes[:, None] + np.arange(BS)[None, :]).ravel()
+        self.global_size = int(BS * sizes.sum())
+        return dofs.astype(PETSc.IntType)
+
+    # -- objects -------------------------------------------------------------
+    def create_matrix(self) -> PETSc.Mat:
+        """A preallocated AIJ matrix with the combined layout and LG map set."""
+        self._check_finalized()
+        A = _cpp.la.petsc.create_matrix(self.comm, self.pattern)
+        A.setLGMap(self.lgmap, self.lgmap)
+        return A
+
+    def create_vector(self) -> PETSc.Vec:
+        """A vector with the combined layout (owned dofs only; LG map set)."""
+        self._check_finalized()
+        n = BS * (self.n_fe_owned + self.n_extra_owned)
+        b = PETSc.Vec().createMPI((n, self.global_size), comm=self.comm)
+        b.setLGMap(self.lgmap)
+        return b
+
+    def _check_finalized(self):
+        if not self._finalized:
+            raise RuntimeError("call CoupledSystem.finalize() first")
+
+    # -- assembly ------------------------------------------------------------
+    def assemble_matrix(self, A: PETSc.Mat, forms, extra=()):
+        """Zero ``A``, add the DOLFINx forms into the FE block, add ``extra``, assemble.
+
+        Args:
+            A: matrix from :meth:`create_matrix`.
+            forms: compiled DOLFINx bilinear forms on V x V (no bcs: constraints
+                are the caller's custom contributions).
+            extra: iterable of ``(blocks, values)``: blocks (n, k) combined local
+                block indices, values (n, 2k, 2k) dense element matrices.
+        """
+        A.zeroEntries()
+        Asub = A.getLocalSubMatrix(self.is_fe, self.is_fe)
+        for form in forms:
+            _cpp.fem.petsc.assemble_matrix(Asub, form, _cpp.fem.pack_constants(form),
+                                           _cpp.fem.pack_coefficients(form), [], True)
+        A.restoreLocalSubMatrix(self.is_fe, self.is_fe, Asub)
+        for blocks, values in extra:
+            self.add_matrix_entries(A, blocks, values)
+        A.assemble()
+
+    @staticmethod
+    def block_dofs(blocks: np.ndarray) -> np.ndarray:
+        """(n, k) block indices -> (n, 2k) dof indices, component-fastest."""
+        blocks = np.asarray(blocks, dtype=PETSc.IntType)
+        return (BS * blocks[:, :, None] + np.arange(BS, dtype=PETSc.IntType)).reshape(len(blocks), -1)
+
+    def add_matrix_entries(self, A, blocks, values):
+        """Add dense element matrices ``values`` (n, 2k, 2k) on ``blocks`` (n, k)."""
+        if len(blocks) == 0:
+            return
+        dofs = self.block_dofs(blocks)
+        A.setValuesLocalRCV(dofs, dofs, np.ascontiguousarray(values, dtype=PETSc.ScalarType).reshape(len(dofs), -1),
+                            addv=PETSc.InsertMode.ADD_VALUES)
+
+    def assemble_vector(self, b: PETSc.Vec, forms, extra=()):
+        """Zero ``b``, add DOLFINx linear forms (FE block) and ``extra``, assemble.
+
+        Args:
+            forms: compiled DOLFINx linear forms on V.
+            extra: iterable of ``(blocks, values)`` with values (n, 2k).
+        """
+        b.zeroEntries()
+        fe_local = np.zeros(BS * self.n_fe_local)
+        for form in forms:
+            _cpp.fem.assemble_vector(fe_local, form, _cpp.fem.pack_constants(form),
+                                     _cpp.fem.pack_coefficients(form))
+        b.setValuesLocal(self.fe_local_dofs, fe_local, addv=PETSc.InsertMode.ADD_VALUES)
+        for blocks, values in extra:
+            if len(blocks):
+                b.setValuesLocal(self.block_dofs(blocks).ravel(),
+                                 np.ascontiguousarray(values, dtype=PETSc.ScalarType).ravel(),
+                                 addv=PETSc.InsertMode.ADD_VALUES)
+        b.assemble()
+
+    def owned_views(self, x: PETSc.Vec):
+        """(FE owned dofs, extra owned dofs) views of a combined vector's local array."""
+        arr = x.getArray(readonly=True)
+        n = BS * self.n_fe_owned
+        return arr[:n], arr[n:]

@@ -1,0 +1,210 @@
+"""Rigid-plastic FE solver: tangent, exact compression, friction, parallel agreement, bad input."""
+import numpy as np
+import pytest
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import demo_upsetting as demo
+import dolfinx_efg as de
+
+
+def small_solver(friction=0.3, axisymmetric=False, comm=MPI.COMM_WORLD):
+    billet = de.rectangular_billet(10.0, 8.0, 4, 4, comm=comm)
+    material = de.PowerLaw(68.9, 0.1)
+    dies = [de.flat_die("top", 8.0, "down", (0.0, -1.0), friction),
+            de.flat_die("bottom", 0.0, "up", friction=friction)]
+    planes = [de.SymmetryPlane("axis", (0.0, 0.0), (1.0, 0.0))] if axisymmetric else \
+        [de.SymmetryPlane("centre", (5.0, 0.0), (1.0, 0.0))]
+    return de.RigidPlasticSolver(de.FEMesh(billet.mesh), material, dies, planes,
+                                 axisymmetric=axisymmetric)
+
+
+@pytest.mark.parametrize("axisymmetric", [False, True])
+def test_tangent_matches_finite_differences(axisymmetric):
+    solver = small_solver(friction=0.3, axisymmetric=axisymmetric)
+    solver.effective_strain[:] = 0.2 + 0.1 * np.arange(solver.effective_strain.size).reshape(
+        solver.effective_strain.shape) % 3
+    solver.prepare_step_state()
+    x = solver.fe_mesh.coordinates()
+    velocity = np.stack([0.05 * x[:, 0] * (1 + 0.1 * x[:, 1]), -x[:, 1] / 8.0 + 0.01 * x[:, 0] ** 2], axis=1)
+    direction = np.stack([np.sin(x[:, 1]), np.cos(x[:, 0])], axis=1)
+    solver.u.x.array[:] = velocity.ravel()
+    residual, A = solver.residual_and_tangent()
+    dv = solver.system.create_vector()
+    n = 2 * solver.fe_mesh.n_owned
+    dv.setArray(direction[: solver.fe_mesh.n_owned].ravel())
+    J_dv = solver.system.create_vector()
+    A.mult(dv, J_dv)
+    h = 1e-6
+    differences = []
+    for sign in (1.0, -1.0):
+        solver.u.x.array[:] = (velocity + sign * h * direction).ravel()
+        differences.append(solver.residual_and_tangent()[0])
+    fd = (differences[0] - differences[1]) / (2 * h)
+    error = (fd - J_dv).norm() / J_dv.norm()
+    assert error < 1e-6, error
+    assert n == J_dv.getLocalSize()
+
+
+@pytest.fixture(scope="module")
+def frictionless_runs():
+    """The demo with its default settings, frictionless, to 50 % reduction."""
+    runs = {}
+    for geometry in ("plane-strain", "axisymmetric"):
+        summary, strokes, loads = demo.main(["--geometry", geometry, "--friction", "0", "--reduction", "0.5",
+                                             "--out", f"results/test-frictionless-{geometry}", "--quiet"])
+        runs[geometry] = summary, strokes, loads
+    return runs
+
+
+@pytest.mark.parametrize("geometry, material, width, height",
+                         [("plane-strain", de.PowerLaw(68.9, 0.1), 40.0, 40.0),
+                          ("axisymmetric", de.PowerLaw(209.0, 0.122), 20.0, 18.0)])
+def test_frictionless_compression_matches_exact_load(frictionless_runs, geometry, material, width, height):
+    summary, strokes, loads = frictionless_runs[geometry]
+    exact = demo.exact_frictionless_load(geometry, material, width, height, strokes)
+    window = (strokes >= 0.05 * height - 1e-9) & (strokes <= 0.5 * height + 1e-9)
+    assert np.count_nonzero(window) >= 40
+    error = np.max(np.abs(loads[window] / exact[window] - 1.0))
+    assert error <= 5e-3, error
+    assert abs(summary["volume_change"]) <= 1e-3
+    assert summary["final_stroke_mm"] == pytest.approx(0.5 * height, rel=1e-12)
+
+
+@pytest.fixture(scope="module")
+def friction_runs():
+    runs = {}
+    for geometry in ("plane-strain", "axisymmetric"):
+        for m in (0.3, 1.0):
+            runs[geometry, m] = demo.main(["--geometry", geometry, "--friction", str(m), "--reduction", "0.4",
+                                           "--out", f"results/test-friction-{geometry}-{m}", "--quiet"])
+    return runs
+
+
+@pytest.mark.parametrize("geometry", ["plane-strain", "axisymmetric"])
+def test_friction_pressure_within_slab_band_and_rising(friction_runs, geometry):
+    """Mean pressure on the nominal contact area against the slab / upper-bound estimate.
+
+    Homogeneous-flow upper bound: plane strain p/2k <= 1 + m w/(4h), axisymmetric
+    p/sigma <= 1 + m d/(3 sqrt3 h); frictionless p/2k = 1 (resp. p/sigma = 1).
+    """
+    previous = None
+    for m in (0.3, 1.0):
+        _, strokes, loads = friction_runs[geometry, m]
+        if geometry == "plane-strain":
+            H, material = 40.0, de.PowerLaw(68.9, 0.1)
+            h = H - strokes
+            w = 40.0 * H / h
+            ratio = loads / w / (2 / np.sqrt(3) * material.flow_stress(2 / np.sqrt(3) * np.log(H / h)))
+            bound = 1 + m * w / (4 * h)
+        else:
+            H, material = 18.0, de.PowerLaw(209.0, 0.122)
+            h = H - strokes
+            radius = 20.0 * np.sqrt(H / h)
+            ratio = loads / (np.pi * radius ** 2) / material.flow_stress(np.log(H / h))
+            bound = 1 + m * 2 * radius / (3 * np.sqrt(3) * h)
+        late = strokes >= 0.1 * H
+        assert np.all(ratio[late] > 1.0)
+        assert np.all(ratio[late] < bound[late])
+        if previous is not None:
+            assert ratio[late].mean() > previous[late].mean() + 0.02
+            assert ratio[-1] > previous[-1] + 0.05
+        previous = ratio
+
+
+def test_friction_barrels_the_free_side(friction_runs):
+    summary, strokes, loads = friction_runs["plane-strain", 1.0]
+    # the demo keeps no mesh; rerun briefly here and look at the free side
+    solver = small_solver(friction=1.0)
+    solver.run(0.3 * 8.0, 0.08)
+    x = solver.fe_mesh.coordinates()
+    right = x[:, 0] > 5.0
+    comm = solver.comm
+    top_edge = comm.allreduce(np.max(x[right & (np.abs(x[:, 1] - x[:, 1].max()) < 1e-9), 0], initial=-1e9), op=MPI.MAX)
+    bulge = comm.allreduce(np.max(x[right, 0], initial=-1e9), op=MPI.MAX)
+    assert bulge > top_edge + 0.2  # barrelling: the free side bulges beyond the die-contact width
+
+
+def test_serial_and_parallel_runs_agree():
+    """Run on all ranks and on each rank alone: same load-stroke curve to 1e-8."""
+    results = []
+    for comm in (MPI.COMM_WORLD, MPI.COMM_SELF):
+        billet = de.plane_strain_billet(10, comm=comm)
+        material = de.PowerLaw(68.9, 0.1)
+        dies = [de.flat_die("top", 40.0, "down", (0.0, -1.0), 0.3), de.flat_die("bottom", 0.0, "up", friction=0.3)]
+        solver = de.RigidPlasticSolver(de.FEMesh(billet.mesh), material, dies,
+                                       [de.SymmetryPlane("centre", (20.0, 0.0), (1.0, 0.0))],
+                                       settings=de.SolverSettings(linear_solver="mumps"))
+        solver.run(12.0, 0.8)
+        results.append(np.array([r.load for r in solver.history]))
+    assert results[0].shape == results[1].shape
+    assert np.max(np.abs(results[0] / results[1] - 1.0)) <= 1e-8
+
+
+@pytest.mark.parametrize("argv, word", [
+    (["--geometry", "spherical"], "--geometry"),
+    (["--reduction", "1.0"], "--reduction"),
+    (["--reduction", "-0.1"], "--reduction"),
+    (["--friction", "2"], "--friction"),
+    (["--method", "magic"], "--method"),
+])
+def test_demo_rejects_bad_input(argv, word, capsys):
+    with pytest.raises(SystemExit):
+        demo.parse_args(argv)
+    assert word in capsys.readouterr().err
+
+
+def test_bad_physical_parameters_are_named():
+    with pytest.raises(ValueError, match="width"):
+        de.rectangular_billet(-40.0, 40.0, 4, 4)
+    with pytest.raises(ValueError, match="n \\(hardening"):
+        de.PowerLaw(68.9, -0.5)
+    with pytest.raises(ValueError, match="penalty"):
+        de.SolverSettings(penalty=-1.0)
+    with pytest.raises(ValueError, match="time_integration"):
+        de.SolverSettings(time_integration="leapfrog")
+
+
+def test_die_that_never_touches_is_refused():
+    billet = de.rectangular_billet(10.0, 8.0, 4, 4)
+    material = de.PowerLaw(68.9, 0.1)
+    far_top = de.flat_die("top", 30.0, "down", (0.0, -1.0))
+    bottom = de.flat_die("bottom", 0.0, "up")
+    solver = de.RigidPlasticSolver(de.FEMesh(billet.mesh), material, [far_top, bottom],
+                                   [de.SymmetryPlane("centre", (5.0, 0.0), (1.0, 0.0))])
+    with pytest.raises(ValueError, match="never touches"):
+        solver.run(5.0, 0.5)
+    floating = de.flat_die("bottom", -2.0, "up")
+    with pytest.raises(ValueError, match="does not touch"):
+        de.RigidPlasticSolver(de.FEMesh(billet.mesh), material, [de.flat_die("top", 8.0, "down", (0, -1.0)),
+                                                                  floating],
+                              [de.SymmetryPlane("centre", (5.0, 0.0), (1.0, 0.0))])
+
+
+def test_diverging_newton_reports_cause():
+    solver = small_solver(friction=0.3)
+    solver.settings.max_iterations = 1
+    solver.settings.max_cutbacks = 1
+    with pytest.raises(de.NewtonDivergedError, match="cut-backs"):
+        solver.run(1.0, 0.5)
+
+
+def test_demo_outputs(tmp_path_factory):
+    out = MPI.COMM_WORLD.bcast(str(tmp_path_factory.mktemp("upset")) if MPI.COMM_WORLD.rank == 0 else None)
+    summary, strokes, loads = demo.main(["--geometry", "axisymmetric", "--friction", "0.3", "--reduction", "0.1",
+                                         "--out", out, "--quiet"])
+    MPI.COMM_WORLD.barrier()
+    import csv
+    import json
+    import os
+    with open(os.path.join(out, "load_stroke.csv")) as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["stroke_mm", "load"] and len(rows) == summary["steps"] + 1
+    assert float(rows[-1][1]) == pytest.approx(loads[-1], rel=1e-15)
+    with open(os.path.join(out, "summary.json")) as f:
+        written = json.load(f)
+    for key in ("geometry", "method", "friction", "reduction", "steps", "newton_iterations", "wall_time_s",
+                "volume_initial", "volume_final", "n_fe_cells", "n_efg_nodes", "ranks"):
+        assert key in written
+    assert written["n_fe_cells"] == 360 and written["ranks"] == MPI.COMM_WORLD.size
+    assert os.path.getsize(os.path.join(out, "load_stroke.png")) > 1000
