@@ -120,7 +120,8 @@ def test_friction_barrels_the_free_side(friction_runs):
     x = solver.fe_mesh.coordinates()
     right = x[:, 0] > 5.0
     comm = solver.comm
-    top_edge = comm.allreduce(np.max(x[right & (np.abs(x[:, 1] - x[:, 1].max()) < 1e-9), 0], initial=-1e9), op=MPI.MAX)
+    top = comm.allreduce(x[:, 1].max(), op=MPI.MAX)
+    top_edge = comm.allreduce(np.max(x[right & (np.abs(x[:, 1] - top) < 1e-9), 0], initial=-1e9), op=MPI.MAX)
     bulge = comm.allreduce(np.max(x[right, 0], initial=-1e9), op=MPI.MAX)
     assert bulge > top_edge + 0.2  # barrelling: the free side bulges beyond the die-contact width
 
