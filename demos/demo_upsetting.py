@@ -179,6 +179,7 @@ def main(argv=None):
         "volume_change": volume_final / volume_initial - 1.0,
         "n_fe_cells": n_cells, "n_efg_nodes": 0, "ranks": comm.size, "load_unit": unit,
         "final_stroke_mm": solver.stroke(), "final_load": float(loads[-1]),
+        "contact_nodes": dict(zip((d.name for d in solver.contact.dies), solver.history[-1].contact_nodes)),
     }
     write_summary(f"{out}/summary.json", summary, comm)
     if comm.rank == 0 and not args.quiet:

@@ -126,6 +126,28 @@ def test_friction_barrels_the_free_side(friction_runs):
     assert bulge > top_edge + 0.2  # barrelling: the free side bulges beyond the die-contact width
 
 
+def test_fold_over_nodes_become_contact_nodes(friction_runs):
+    """With sticking friction the free sides fold onto the dies (paper billet: 21 nodes per face at the start)."""
+    summary, _, _ = friction_runs["plane-strain", 1.0]
+    assert summary["contact_nodes"]["top"] > 21 and summary["contact_nodes"]["bottom"] > 21
+
+
+def test_tensile_contact_nodes_are_released():
+    solver = small_solver(friction=0.0)
+    contact = solver.contact
+    top = contact.die_active[0].copy()
+    n_top = solver.comm.allreduce(int(np.count_nonzero(top & contact.owned)), op=MPI.SUM)
+    assert n_top == 5
+    reactions = np.zeros((solver.fe_mesh.n_local, 2))
+    x = solver.fe_mesh.coordinates()
+    # the die pushes (-y) on every top node except those right of x = 7, which it pulls (+y)
+    reactions[top, 1] = np.where(x[top, 0] > 7.0, 1.0, -1.0)
+    released = contact.release_tensile(reactions)
+    expected = solver.comm.allreduce(int(np.count_nonzero(top & contact.owned & (x[:, 0] > 7.0))), op=MPI.SUM)
+    assert released == expected == 2
+    assert solver.comm.allreduce(int(np.count_nonzero(contact.die_active[0] & contact.owned)), op=MPI.SUM) == 3
+
+
 def test_serial_and_parallel_runs_agree():
     """Run on all ranks and on each rank alone: same load-stroke curve to 1e-8."""
     results = []
