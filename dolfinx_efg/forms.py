@@ -84,7 +84,6 @@ class RigidPlasticForms:
         self.jacobian = [compile(ufl.derivative(residual_plastic, u, du)),
                          compile(ufl.derivative(residual_volume, u, du))]
         self.rate_expression = dolfinx.fem.Expression(ufl.sqrt(rate2), self.quadrature_points())
-        self.volumetric_expression = dolfinx.fem.Expression(volumetric, self.quadrature_points())
 
     def kinematics(self, u):
         """(2/3 eps:eps, volumetric strain rate, volume weight) of eq. 23, 25-28."""

@@ -167,7 +167,6 @@ class RigidPlasticSolver:
         self._setup_linear_solver()
         self.time = 0.0
         self.history: list[StepRecord] = []
-        self.debug = False
         self._previous = None
         self.total_iterations = 0
         self._check_dies_touch(dies, x)
@@ -189,9 +188,8 @@ class RigidPlasticSolver:
         self.ksp = ksp
 
     def _check_dies_touch(self, dies, x):
-        """Refuse dies that never reach the billet within a generous stroke."""
+        """Refuse fixed dies that do not touch the billet at the start (it would float)."""
         boundary = x[self.fe_mesh.boundary_nodes]
-        height = self.reference_die.velocity  # noqa: F841 (documentation of intent below)
         for die in dies:
             gap_now = die.signed_distance(boundary).min() if len(boundary) else np.inf
             gap_now = self.comm.allreduce(gap_now, op=MPI.MIN)
@@ -285,7 +283,6 @@ class RigidPlasticSolver:
             if not np.isfinite(residual_norm):
                 raise _StepFailed("non-finite residual")
             violation = self.contact.constraint_violation(self._u_nodes())
-            if self.debug: print(iteration, residual_norm, self.internal_norm, correction, violation)
             converged = (correction <= s.velocity_tolerance * speed
                          and residual_norm <= s.residual_tolerance * max(self.internal_norm, 1e-300)
                          and violation <= s.constraint_tolerance * speed)
@@ -346,7 +343,7 @@ class RigidPlasticSolver:
         u0 = self.u.x.array.copy()
         contact0 = self.contact.state()
         strain0 = self.effective_strain
-        done, cutbacks, iterations = 0.0, 0, 0
+        cutbacks = 0
         while True:
             try:
                 record = self._advance_once(dt, x0, d0, strain0)
@@ -364,7 +361,6 @@ class RigidPlasticSolver:
                         f"step cut-backs (last step {dt:.3g} s): {failure}. Try a smaller step, a lower "
                         "penalty or a larger limiting_rate_ratio.") from None
                 dt *= 0.5
-        del done, iterations
         record.cutbacks = cutbacks
         self.history.append(record)
         return record
