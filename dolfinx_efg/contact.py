@@ -6,6 +6,16 @@ own dof block; for a meshless node it is the interpolated velocity
 code serves dofs of both kinds. The contribution of a node is a small dense
 block on the combined [FE | extra] system (:mod:`dolfinx_efg.system`).
 
+How meshless dofs plug in: :meth:`ContactManager.contributions` returns, per
+constrained node, a 2 x 2 energy Hessian ``K`` and force ``f`` in terms of the
+node's velocity, with the node's block list (today one FE block). For a
+meshless node the velocity is ``(phi^T (x) I_2) u`` over its support blocks
+(combined local indices ``n_fe_local + j``), so the same ``K`` and ``f`` become
+``(phi phi^T) (x) K`` and ``phi (x) f`` on those blocks; the support couplings
+are declared to :class:`dolfinx_efg.system.CoupledSystem` before ``finalize()``.
+The reactions of meshless contact nodes are then the interpolated residual
+``phi^T r_int``.
+
 Normal condition: the normal velocity of a contact node equals the die's,
 ``g = (v - V_die) . n = 0``, imposed by an augmented-Lagrangian penalty
 (energy ``kappa/2 g^2 + lambda g``, multiplier update ``lambda += kappa g``
