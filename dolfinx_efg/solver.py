@@ -104,6 +104,7 @@ class StepRecord:
     dt: float
     volume: float
     contact_nodes: list = field(default_factory=list)
+    cutbacks: int = 0      # step halvings this step needed
 
 
 class RigidPlasticSolver:
@@ -234,17 +235,18 @@ class RigidPlasticSolver:
         return total + self.comm.allreduce(contact_energy, op=MPI.SUM)
 
     def _assemble_residual(self):
-        """Internal force (DOLFINx forms) and total residual; returns (r_int owned nodes, norms)."""
+        """Internal force (DOLFINx forms) plus contact/friction into ``self.b``.
+
+        Returns the internal force at owned nodes (the reactions) and the
+        contact tangent blocks at the same velocity, for the Newton matrix.
+        """
         self.system.assemble_vector(self.b, self.forms.residual)
         internal = self.b.getArray(readonly=True)[: 2 * self.fe_mesh.n_owned].reshape(-1, 2).copy()
-        _, residuals, _ = self.contact.contributions(self._u_nodes(), need_matrix=False)
         self.internal_norm = self.b.norm()
-        if residuals:
-            for blocks, values in residuals:
-                self.b.setValuesLocal(self.system.block_dofs(blocks).ravel(), values.ravel(),
-                                      addv=PETSc.InsertMode.ADD_VALUES)
+        _, residuals, tangents = self.contact.contributions(self._u_nodes())
+        self.system.add_vector_entries(self.b, residuals)
         self.b.assemble()
-        return internal
+        return internal, tangents
 
     def _reactions(self, internal):
         reactions = np.zeros((self.fe_mesh.n_local, 2))
@@ -258,9 +260,8 @@ class RigidPlasticSolver:
         state, hardening and friction state. Returns (residual copy, matrix).
         """
         self.contact.prepare(self.fe_mesh.coordinates())
-        self._assemble_residual()
+        _, tangents = self._assemble_residual()
         residual = self.b.copy()
-        _, _, tangents = self.contact.contributions(self._u_nodes())
         self.system.assemble_matrix(self.A, self.forms.jacobian, tangents)
         return residual, self.A
 
@@ -278,7 +279,7 @@ class RigidPlasticSolver:
         self.contact.prepare(self.fe_mesh.coordinates())
         correction = np.inf
         for iteration in range(1, s.max_iterations + 1):
-            internal = self._assemble_residual()
+            internal, tangents = self._assemble_residual()
             residual_norm = self.b.norm()
             if not np.isfinite(residual_norm):
                 raise _StepFailed("non-finite residual")
@@ -292,7 +293,6 @@ class RigidPlasticSolver:
                     correction = np.inf
                     continue
                 return iteration - 1, self._reactions(internal)
-            _, _, tangents = self.contact.contributions(self._u_nodes())
             self.system.assemble_matrix(self.A, self.forms.jacobian, tangents)
             self.b.scale(-1.0)
             self.ksp.setOperators(self.A)

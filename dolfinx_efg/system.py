@@ -223,12 +223,16 @@ class CoupledSystem:
             _cpp.fem.assemble_vector(fe_local, form, _cpp.fem.pack_constants(form),
                                      _cpp.fem.pack_coefficients(form))
         b.setValuesLocal(self.fe_local_dofs, fe_local, addv=PETSc.InsertMode.ADD_VALUES)
+        self.add_vector_entries(b, extra)
+        b.assemble()
+
+    def add_vector_entries(self, b, extra):
+        """Add ``(blocks (n, k), values (n, 2k))`` pairs into ``b`` (call ``b.assemble()`` after)."""
         for blocks, values in extra:
             if len(blocks):
                 b.setValuesLocal(self.block_dofs(blocks).ravel(),
                                  np.ascontiguousarray(values, dtype=PETSc.ScalarType).ravel(),
                                  addv=PETSc.InsertMode.ADD_VALUES)
-        b.assemble()
 
     def owned_views(self, x: PETSc.Vec):
         """(FE owned dofs, extra owned dofs) views of a combined vector's local array."""

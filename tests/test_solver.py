@@ -112,9 +112,8 @@ def test_friction_pressure_within_slab_band_and_rising(friction_runs, geometry):
         previous = ratio
 
 
-def test_friction_barrels_the_free_side(friction_runs):
-    summary, strokes, loads = friction_runs["plane-strain", 1.0]
-    # the demo keeps no mesh; rerun briefly here and look at the free side
+def test_friction_barrels_the_free_side():
+    # the demo keeps no mesh: run a small billet and look at its free side
     solver = small_solver(friction=1.0)
     solver.run(0.3 * 8.0, 0.08)
     x = solver.fe_mesh.coordinates()
