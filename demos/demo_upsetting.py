@@ -47,7 +47,7 @@ import dolfinx_efg as de
 from dolfinx_efg.output import plot_load_stroke, write_load_stroke, write_summary
 
 GEOMETRIES = ("plane-strain", "axisymmetric")
-METHODS = ("fe",)
+METHODS = ("fe", "efg", "coupled")
 
 
 def exact_frictionless_load(geometry, material, width, height, stroke):
@@ -74,6 +74,12 @@ def parse_args(argv=None):
     parser.add_argument("--resolution", type=int, default=1,
                         help="refinement factor of the paper billets (1: 441 / 399 nodes)")
     parser.add_argument("--penalty", type=float, default=de.SolverSettings.penalty)
+    parser.add_argument("--alpha-scale", type=float, default=de.DEFAULT_ALPHA_SCALE,
+                        help="EFG support size factor of eq. 16")
+    parser.add_argument("--quadrature-degree", type=int, default=de.DEFAULT_EFG_QUADRATURE_DEGREE,
+                        help="Gauss degree of the EFG background cells (4: 3 x 3 points)")
+    parser.add_argument("--efg-box", action="append", default=[], metavar="x0,y0,x1,y1",
+                        help="coupled: convert the cells whose centroid is in this box (mm); may repeat")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if args.geometry not in GEOMETRIES:
@@ -88,6 +94,20 @@ def parse_args(argv=None):
         parser.error(f"--step must be in (0, reduction), got {args.step}")
     if args.resolution < 1:
         parser.error(f"--resolution must be >= 1, got {args.resolution}")
+    if not (args.alpha_scale > 0.0):
+        parser.error(f"--alpha-scale must be > 0, got {args.alpha_scale}")
+    boxes = []
+    for text in args.efg_box:
+        try:
+            box = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            box = ()
+        if len(box) != 4 or box[0] >= box[2] or box[1] >= box[3]:
+            parser.error(f"--efg-box must be x0,y0,x1,y1 with x0 < x1 and y0 < y1, got {text!r}")
+        boxes.append(box)
+    args.efg_box = boxes
+    if args.method == "coupled" and not boxes:
+        parser.error("--method coupled needs at least one --efg-box x0,y0,x1,y1")
     return args
 # -
 
@@ -124,7 +144,16 @@ def build_model(args, comm=MPI.COMM_WORLD):
         planes = [de.SymmetryPlane("centre line", (20.0, 0.0), (1.0, 0.0))]
     fe_mesh = de.FEMesh(billet.mesh)
     settings = de.SolverSettings(penalty=args.penalty)
-    solver = de.RigidPlasticSolver(fe_mesh, material, dies, planes, axisymmetric=axisymmetric,
+    if args.method == "fe":
+        discretization = fe_mesh
+    elif args.method == "efg":
+        discretization = de.Discretization.element_free(fe_mesh, args.alpha_scale, args.quadrature_degree)[0]
+    else:
+        converting = de.cells_in_boxes(fe_mesh.coordinates(), fe_mesh.cells[: fe_mesh.n_cells_owned],
+                                       args.efg_box)
+        discretization = de.Discretization.coupled(fe_mesh, converting, args.alpha_scale,
+                                                   args.quadrature_degree)[0]
+    solver = de.RigidPlasticSolver(discretization, material, dies, planes, axisymmetric=axisymmetric,
                                    height=height, settings=settings)
     return billet, material, solver
 # -
@@ -170,14 +199,16 @@ def main(argv=None):
     plot_load_stroke(f"{out}/load_stroke.png", strokes, loads, f"{args.method}, m = {args.friction}",
                      unit, reference, comm)
     volume_final = solver.volume()
-    n_cells = comm.allreduce(solver.fe_mesh.n_cells_owned, op=MPI.SUM)
+    disc = solver.disc
+    n_cells = comm.allreduce(len(disc.fe_cells), op=MPI.SUM)
+    n_interface = comm.allreduce(len(disc.interface_cells), op=MPI.SUM)
     summary = {
         "geometry": args.geometry, "method": args.method, "friction": args.friction,
         "reduction": args.reduction, "symmetry": args.symmetry, "step": args.step,
         "steps": len(solver.history), "newton_iterations": solver.total_iterations,
         "wall_time_s": wall, "volume_initial": volume_initial, "volume_final": volume_final,
         "volume_change": volume_final / volume_initial - 1.0,
-        "n_fe_cells": n_cells, "n_efg_nodes": 0, "ranks": comm.size, "load_unit": unit,
+        "n_fe_cells": n_cells, "n_efg_nodes": disc.n_efg, "n_interface_cells": n_interface, "ranks": comm.size, "load_unit": unit,
         "final_stroke_mm": solver.stroke(), "final_load": float(loads[-1]),
         "contact_nodes": dict(zip((d.name for d in solver.contact.dies), solver.history[-1].contact_nodes)),
     }

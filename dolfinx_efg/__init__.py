@@ -7,6 +7,9 @@ rigid-plastic flow formulation (eq. 17-28) on DOLFINx, MLS/EFG shape functions
 from .billets import Billet, axisymmetric_billet, plane_strain_billet, rectangular_billet
 from .contact import SymmetryPlane
 from .dies import Arc, RigidDie, Segment, flat_die
+from .discretization import Discretization
+from .efg import DEFAULT_ALPHA_SCALE, DEFAULT_EFG_QUADRATURE_DEGREE, EFGRegion
+from .regions import cells_in_boxes
 from .fe_mesh import FEMesh
 from .materials import Material, PowerLaw, TabulatedCurve
 from .solver import NewtonDivergedError, RigidPlasticSolver, SolverSettings, StepRecord
@@ -17,4 +20,5 @@ __version__ = "0.1.0"
 __all__ = ["Billet", "axisymmetric_billet", "plane_strain_billet", "rectangular_billet",
            "SymmetryPlane", "Arc", "RigidDie", "Segment", "flat_die", "FEMesh", "Material",
            "PowerLaw", "TabulatedCurve", "NewtonDivergedError", "RigidPlasticSolver",
-           "SolverSettings", "StepRecord", "CoupledSystem"]
+           "SolverSettings", "StepRecord", "CoupledSystem", "Discretization", "EFGRegion",
+           "DEFAULT_ALPHA_SCALE", "DEFAULT_EFG_QUADRATURE_DEGREE", "cells_in_boxes"]

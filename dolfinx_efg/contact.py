@@ -71,7 +71,9 @@ class ContactManager:
     """Active sets, multipliers and the contact/friction kernels.
 
     Args:
-        fe_mesh: :class:`dolfinx_efg.fe_mesh.FEMesh`.
+        fe_mesh: the node view: :class:`dolfinx_efg.fe_mesh.FEMesh` or
+            :class:`dolfinx_efg.discretization.Discretization` (node indices are
+            its combined blocks; the velocity at a node is interpolated).
         dies: list of :class:`dolfinx_efg.dies.RigidDie`.
         planes: list of :class:`SymmetryPlane`.
         axisymmetric: (r, z) geometry.
@@ -86,7 +88,7 @@ class ContactManager:
         self.axisymmetric = axisymmetric
         self.tolerance = float(tolerance)
         n = fe_mesh.n_local
-        self.owned = np.arange(n) < fe_mesh.n_owned
+        self.owned = np.asarray(fe_mesh.owned, dtype=bool)
         x = fe_mesh.coordinates()
         self.die_active = [np.zeros(n, bool) for _ in self.dies]
         self.die_normal = [np.zeros((n, 2)) for _ in self.dies]
@@ -141,6 +143,11 @@ class ContactManager:
             on = active[candidates]
             x[candidates[on]] = closest[on]
             self.die_normal[k][candidates[on]] = normal[on]
+        # Symmetry-plane nodes stay on their plane (meshless nodes move with the
+        # interpolated velocity, whose normal part is zero only on average).
+        for plane, on in zip(self.planes, self.plane_nodes):
+            offset = (x[on] - plane.point) @ plane.normal
+            x[on] -= offset[:, None] * plane.normal
         return x
 
     def update_normals(self, x: np.ndarray):
@@ -200,42 +207,66 @@ class ContactManager:
             yield idx, np.broadcast_to(plane.normal, (idx.size, 2)), np.zeros(2), \
                 self.plane_multiplier[p], None
 
+    def _kernel(self, idx, normal, velocity, multiplier, friction, u_nodes, need_matrix=True):
+        """(energy, force (n, 2), stiffness (n, 2, 2) or None) of one constraint set."""
+        u0 = self.friction_velocity
+        rel = u_nodes[idx] - velocity
+        gap_rate = np.einsum("ij,ij->i", rel, normal)
+        kappa, lam = self.kappa[idx], multiplier[idx]
+        energy = np.sum(0.5 * kappa * gap_rate ** 2 + lam * gap_rate)
+        force = (kappa * gap_rate + lam)[:, None] * normal
+        stiff = kappa[:, None, None] * normal[:, :, None] * normal[:, None, :] if need_matrix else None
+        if friction is not None:
+            tangent = np.stack([-normal[:, 1], normal[:, 0]], axis=1)
+            slip = np.einsum("ij,ij->i", rel, tangent)
+            ratio = slip / u0
+            energy += np.sum(friction * (np.abs(slip) * np.arctan(np.abs(ratio))
+                                         - 0.5 * u0 * np.log1p(ratio ** 2)))
+            force += (friction * np.arctan(ratio))[:, None] * tangent
+            if need_matrix:
+                stiff += (friction * u0 / (u0 ** 2 + slip ** 2))[:, None, None] * \
+                    tangent[:, :, None] * tangent[:, None, :]
+        return energy, force, stiff
+
     def contributions(self, u_nodes: np.ndarray, need_matrix=True):
         """Energy, residual and tangent blocks of all constraints and friction.
 
         Uses the state of the last :meth:`prepare`.
 
         Args:
-            u_nodes: (n_local, 2) nodal velocities (mm/s).
+            u_nodes: (n_local, 2) velocities at the nodes (mm/s).
         Returns:
-            (energy on this rank, [(blocks, residual (n, 2))], [(blocks, tangent (n, 2, 2))]).
+            (energy on this rank, [(nodes (n, 1), residual (n, 2))],
+            [(nodes (n, 1), tangent (n, 2, 2))]).
         """
         energy = 0.0
         residuals, tangents = [], []
-        u0 = self.friction_velocity
         for idx, normal, velocity, multiplier, friction in self._terms():
             if idx.size == 0:
                 continue
-            rel = u_nodes[idx] - velocity
-            gap_rate = np.einsum("ij,ij->i", rel, normal)
-            kappa, lam = self.kappa[idx], multiplier[idx]
-            energy += np.sum(0.5 * kappa * gap_rate ** 2 + lam * gap_rate)
-            force = (kappa * gap_rate + lam)[:, None] * normal
-            stiff = kappa[:, None, None] * normal[:, :, None] * normal[:, None, :]
-            if friction is not None:
-                tangent = np.stack([-normal[:, 1], normal[:, 0]], axis=1)
-                slip = np.einsum("ij,ij->i", rel, tangent)
-                ratio = slip / u0
-                energy += np.sum(friction * (np.abs(slip) * np.arctan(np.abs(ratio))
-                                             - 0.5 * u0 * np.log1p(ratio ** 2)))
-                force += (friction * np.arctan(ratio))[:, None] * tangent
-                stiff += (friction * u0 / (u0 ** 2 + slip ** 2))[:, None, None] * \
-                    tangent[:, :, None] * tangent[:, None, :]
+            e, force, stiff = self._kernel(idx, normal, velocity, multiplier, friction, u_nodes, need_matrix)
+            energy += e
             blocks = idx[:, None].astype(np.int32)
             residuals.append((blocks, force))
             if need_matrix:
                 tangents.append((blocks, stiff))
         return energy, residuals, tangents
+
+    def die_node_forces(self, u_nodes: np.ndarray) -> list:
+        """Force of each die on the billet at its owned contact nodes: (n_local, 2) arrays (N/mm or N).
+
+        The constraint's force on the node velocity is the die's reaction with
+        the opposite sign (at convergence it equals the internal force there).
+        """
+        forces = []
+        terms = list(self._terms())
+        for k in range(len(self.dies)):
+            idx, normal, velocity, multiplier, friction = terms[k]
+            out = np.zeros((len(u_nodes), 2))
+            if idx.size:
+                out[idx] = -self._kernel(idx, normal, velocity, multiplier, friction, u_nodes, False)[1]
+            forces.append(out)
+        return forces
 
     def update_multipliers(self, u_nodes: np.ndarray) -> float:
         """Augmented-Lagrangian update; returns max |g| over owned constrained nodes (mm/s)."""
@@ -257,18 +288,20 @@ class ContactManager:
                 worst = max(worst, float(np.max(np.abs(g))))
         return self.fe_mesh.comm.allreduce(worst, op=MPI.MAX)
 
-    def release_tensile(self, reactions: np.ndarray) -> int:
+    def release_tensile(self, reactions) -> int:
         """Release owned contact nodes pulled by the die; returns the global count.
 
         Args:
-            reactions: (n_local, 2) force of the dies on the billet at nodes (N/mm or N).
+            reactions: (n_local, 2) force of the dies on the billet at nodes
+                (N/mm or N), or a list of such arrays, one per die.
         """
         released = 0
         for k in range(len(self.dies)):
             idx = np.flatnonzero(self.die_active[k] & self.owned)
             if idx.size == 0:
                 continue
-            pressure = np.einsum("ij,ij->i", reactions[idx], self.die_normal[k][idx])
+            r = reactions[k] if isinstance(reactions, list) else reactions
+            pressure = np.einsum("ij,ij->i", r[idx], self.die_normal[k][idx])
             scale = np.max(np.abs(pressure)) if pressure.size else 0.0
             tensile = idx[pressure < -1e-6 * scale]
             self.die_active[k][tensile] = False
@@ -279,12 +312,17 @@ class ContactManager:
             self.refresh_active_ghosts()
         return released
 
-    def die_forces(self, reactions: np.ndarray) -> list:
-        """Total force (2-vector) of each die on the billet, summed over ranks."""
+    def die_forces(self, reactions) -> list:
+        """Total force (2-vector) of each die on the billet, summed over ranks.
+
+        Args:
+            reactions: as for :meth:`release_tensile`.
+        """
         forces = []
         for k in range(len(self.dies)):
             idx = np.flatnonzero(self.die_active[k] & self.owned)
-            local = reactions[idx].sum(axis=0) if idx.size else np.zeros(2)
+            r = reactions[k] if isinstance(reactions, list) else reactions
+            local = r[idx].sum(axis=0) if idx.size else np.zeros(2)
             forces.append(self.fe_mesh.comm.allreduce(local, op=MPI.SUM))
         return forces
 

@@ -36,6 +36,8 @@ class FEMesh:
         imap = self.V.dofmap.index_map
         self.n_owned = imap.size_local
         self.n_local = imap.size_local + imap.num_ghosts
+        #: (n_local,) bool: nodes this rank owns.
+        self.owned = np.arange(self.n_local) < self.n_owned
         tdim = mesh.topology.dim
         cell_map = mesh.topology.index_map(tdim)
         self.n_cells_owned = cell_map.size_local
@@ -102,11 +104,16 @@ class FEMesh:
         return vec.array.reshape(values.shape).copy()
 
     # -- integrals --------------------------------------------------------------
-    def volume_form(self, axisymmetric: bool):
-        """Compiled form of the billet volume: area (mm^2/mm) or 2 pi r dA (mm^3)."""
+    def volume_form(self, axisymmetric: bool, cell_tags=None, tag: int = 1):
+        """Compiled form of the volume: area (mm^2/mm) or 2 pi r dA (mm^3).
+
+        With ``cell_tags`` only the cells tagged ``tag`` count.
+        """
         x = ufl.SpatialCoordinate(self.mesh)
         weight = 2.0 * np.pi * x[0] if axisymmetric else 1.0
-        return dolfinx.fem.form(weight * ufl.dx(domain=self.mesh, metadata={"quadrature_degree": 2}))
+        measure = ufl.dx(domain=self.mesh, subdomain_data=cell_tags, subdomain_id=tag if cell_tags is not None
+                         else "everywhere", metadata={"quadrature_degree": 2})
+        return dolfinx.fem.form(weight * measure)
 
     def assemble_scalar(self, form) -> float:
         """Assemble a scalar form and sum over ranks."""

@@ -48,9 +48,13 @@ class RigidPlasticForms:
         V: vector P1 space (mm/s).
         axisymmetric: (r, z) axisymmetry instead of plane strain.
         rate_sensitivity: m of the material (0: rate independent).
+        cell_tags: optional cell meshtags; the forms then integrate only the
+            cells tagged ``tag`` (the FE cells of a coupled model: interface
+            cells are integrated by :mod:`dolfinx_efg.kernels`).
+        tag: the FE cell tag.
     """
 
-    def __init__(self, V, axisymmetric: bool, rate_sensitivity: float = 0.0):
+    def __init__(self, V, axisymmetric: bool, rate_sensitivity: float = 0.0, cell_tags=None, tag: int = 1):
         mesh = V.mesh
         self.V = V
         self.axisymmetric = axisymmetric
@@ -74,6 +78,11 @@ class RigidPlasticForms:
         psi = h * regularised2 ** ((m + 1.0) / 2.0) / (m + 1.0)
         dx_plastic = ufl.dx(metadata={"quadrature_degree": PLASTIC_QUADRATURE_DEGREE})
         dx_reduced = ufl.dx(metadata={"quadrature_degree": 1})
+        if cell_tags is not None:
+            dx_plastic = ufl.dx(domain=mesh, subdomain_data=cell_tags, subdomain_id=tag,
+                                metadata={"quadrature_degree": PLASTIC_QUADRATURE_DEGREE})
+            dx_reduced = ufl.dx(domain=mesh, subdomain_data=cell_tags, subdomain_id=tag,
+                                metadata={"quadrature_degree": 1})
         energy_plastic = psi * weight * dx_plastic
         energy_volume = 0.5 * self.penalty * volumetric ** 2 * weight * dx_reduced
         residual_plastic = ufl.derivative(energy_plastic, u, v)

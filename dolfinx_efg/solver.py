@@ -30,9 +30,17 @@ fixed configuration, then moves the nodes (updated Lagrangian, paper section
   dropped: twice the solves, and on the rate-independent square billet, whose
   functional is nearly flat along X-shaped shear mechanisms, it amplified
   mechanism perturbations step after step; so did ramping the first AB2 steps.)
-* **Effective strain** accumulates at the 2 x 2 quadrature points with the same
-  rule as the nodes; the flow stress of a solve is taken at the strain of the
-  step's start.
+* **Effective strain** accumulates at the quadrature points (2 x 2 in FE
+  cells, the EFG rule in background and interface cells) with the same rule as
+  the nodes; the flow stress of a solve is taken at the strain of the step's
+  start.
+* **Discretisations**: the solver works on a
+  :class:`dolfinx_efg.discretization.Discretization` (plain FE, full EFG or
+  coupled). FE cells are assembled by DOLFINx, EFG and interface cells by
+  :class:`dolfinx_efg.kernels.RigidPlasticKernel`, into one PETSc matrix. EFG
+  shape functions are rebuilt at the start of every step on the current
+  nodes; the PETSc pattern is rebuilt only when a support outgrows the
+  declared couplings (declared with a radius margin).
 """
 from __future__ import annotations
 
@@ -46,7 +54,10 @@ from petsc4py import PETSc
 import dolfinx
 
 from .contact import ContactManager
+from .discretization import FE_TAG, Discretization
+from .fe_mesh import FEMesh
 from .forms import RigidPlasticForms
+from .kernels import RigidPlasticKernel
 from .system import CoupledSystem
 
 __all__ = ["SolverSettings", "RigidPlasticSolver", "NewtonDivergedError", "StepRecord"]
@@ -108,10 +119,11 @@ class StepRecord:
 
 
 class RigidPlasticSolver:
-    """Rigid-plastic FE solver on a DOLFINx mesh (paper eq. 17-28).
+    """Rigid-plastic solver on FE, EFG or coupled discretisations (paper eq. 17-28).
 
     Args:
-        fe_mesh: :class:`dolfinx_efg.fe_mesh.FEMesh` of the billet.
+        discretization: :class:`dolfinx_efg.discretization.Discretization`, or
+            an :class:`dolfinx_efg.fe_mesh.FEMesh` (plain FE).
         material: :class:`dolfinx_efg.materials.Material`.
         dies: rigid dies; the first moving one is the reference for the load.
         planes: symmetry planes (:class:`dolfinx_efg.contact.SymmetryPlane`).
@@ -120,61 +132,109 @@ class RigidPlasticSolver:
         settings: :class:`SolverSettings`.
     """
 
-    def __init__(self, fe_mesh, material, dies, planes=(), axisymmetric=False, height=None,
+    def __init__(self, discretization, material, dies, planes=(), axisymmetric=False, height=None,
                  settings=None):
+        if isinstance(discretization, FEMesh):
+            discretization = Discretization.finite_element(discretization)
         self.settings = settings or SolverSettings()
-        self.fe_mesh = fe_mesh
         self.material = material
         self.axisymmetric = axisymmetric
-        self.comm = fe_mesh.comm
+        self.disc = discretization
+        self.comm = discretization.comm
+        discretization.axisymmetric = axisymmetric
         moving = [d for d in dies if d.moving]
         if not moving:
             raise ValueError("at least one die must move (give it a non-zero velocity)")
         self.reference_die = moving[0]
-        x = fe_mesh.coordinates()
+        x = discretization.coordinates()
+        live = x[discretization.owned]
         if height is None:
-            height = self.comm.allreduce(np.ptp(x[:, 1]) if len(x) else 0.0, op=MPI.MAX)
+            top = self.comm.allreduce(live[:, 1].max() if len(live) else -np.inf, op=MPI.MAX)
+            bottom = self.comm.allreduce(live[:, 1].min() if len(live) else np.inf, op=MPI.MIN)
+            height = top - bottom
         speed = max(np.linalg.norm(d.velocity) for d in dies)
         self.reference_rate = speed / height
         self.reference_stress = float(material.flow_stress(0.1, self.reference_rate))
         self.alpha = self.settings.penalty * self.reference_stress / self.reference_rate
         self.limiting_rate = self.settings.limiting_rate_ratio * self.reference_rate
-
-        self.forms = RigidPlasticForms(fe_mesh.V, axisymmetric, material.rate_sensitivity)
-        self.forms.penalty.value = self.alpha
-        self.forms.limiting_rate.value = self.limiting_rate
-        self.u = self.forms.u
-        edges = fe_mesh.boundary_edges
+        self.kernel = RigidPlasticKernel(axisymmetric, material.rate_sensitivity)
+        edges = discretization.boundary_edges[discretization.boundary_edge_owned]
         lengths = np.linalg.norm(x[edges[:, 1]] - x[edges[:, 0]], axis=1)
         total = self.comm.allreduce(np.array([lengths.sum(), lengths.size], float), op=MPI.SUM)
         self.cell_size = total[0] / max(total[1], 1.0)
-        tolerance = self.settings.contact_tolerance * self.cell_size
-        self.contact = ContactManager(fe_mesh, dies, planes, axisymmetric, tolerance)
-        self.contact.set_penalty(self.alpha, x, self.cell_size, self.settings.contact_penalty)
         self.friction_velocity = self.settings.friction_velocity_ratio * speed
-
-        n_cells = fe_mesh.n_cells_local
-        self.qp_dofs = self.forms.qp_dofs(n_cells)
-        self.cells_all = np.arange(n_cells, dtype=np.int32)
-        self.effective_strain = np.zeros((n_cells, 4))
-        self.effective_rate = np.full((n_cells, 4), self.reference_rate)
-        self.volume_form = fe_mesh.volume_form(axisymmetric)
-
-        self.system = CoupledSystem(fe_mesh.V)
-        self.system.finalize(self.forms.jacobian[0])
-        self.A = self.system.create_matrix()
-        self.b = self.system.create_vector()
-        self.du = self.system.create_vector()
-        self._setup_linear_solver()
         self.time = 0.0
         self.history: list[StepRecord] = []
-        self._previous = None
         self.total_iterations = 0
+        self.conversions = []
+        self._timers = {"assembly": 0.0, "solve": 0.0, "shape_functions": 0.0, "efg_kernels": 0.0}
+        self._setup_discretization(discretization)
+        self.contact = self._new_contact(dies, planes)
         self._check_dies_touch(dies, x)
-        self.fe_mesh.set_coordinates(self.contact.capture(x))
+        self.disc.set_coordinates(self.contact.capture(self.disc.coordinates()))
         self.contact.refresh_active_ghosts()
 
     # -- set-up helpers --------------------------------------------------------
+    def _new_contact(self, dies, planes):
+        tolerance = self.settings.contact_tolerance * self.cell_size
+        contact = ContactManager(self.disc, dies, planes, self.axisymmetric, tolerance)
+        contact.set_penalty(self.alpha, self.disc.coordinates(), self.cell_size, self.settings.contact_penalty)
+        return contact
+
+    def _setup_discretization(self, disc, strain_fe=None, strain_custom=None, u_fe=None, u_extra=None):
+        """Forms, history arrays and the PETSc system of ``disc``."""
+        self.disc = disc
+        disc.axisymmetric = self.axisymmetric
+        self.fe_mesh = disc.fe
+        m = self.material.rate_sensitivity
+        if disc.has_fe:
+            self.forms = RigidPlasticForms(disc.fe.V, self.axisymmetric, m, disc.fe_tags, FE_TAG)
+            self.forms.penalty.value = self.alpha
+            self.forms.limiting_rate.value = self.limiting_rate
+            self.u = self.forms.u
+            if u_fe is not None:
+                self.u.x.array[:] = u_fe.ravel()
+            n_cells = disc.fe.n_cells_local
+            self.qp_dofs = self.forms.qp_dofs(n_cells)
+            self.effective_strain = np.zeros((n_cells, 4)) if strain_fe is None else strain_fe
+            self.effective_rate = np.full((n_cells, 4), self.reference_rate)
+            self.volume_form = disc.fe.volume_form(self.axisymmetric, disc.fe_tags, FE_TAG)
+            self.fe_forms = (self.forms.energy, self.forms.residual, self.forms.jacobian)
+        else:
+            self.forms, self.u, self.volume_form = None, None, None
+            self.qp_dofs = np.zeros((0, 4), np.int32)
+            self.effective_strain = np.zeros((0, 4))
+            self.effective_rate = np.zeros((0, 4))
+            self.fe_forms = ([], [], [])
+        self.u_extra = np.zeros((disc.n_efg, 2)) if u_extra is None else u_extra
+        if disc.has_custom:
+            start = time.perf_counter()
+            disc.update()
+            self._timers["shape_functions"] += time.perf_counter() - start
+            nq = disc.quadrature_points_per_cell
+            self.custom_strain = strain_custom or [np.zeros((p["data"].n_cells, nq)) for p in disc.parts]
+            self.custom_rate = [np.full_like(a, self.reference_rate) for a in self.custom_strain]
+        else:
+            self.custom_strain, self.custom_rate = [], []
+        self.custom_hardening = [self.material.hardening(a) for a in self.custom_strain]
+        self._build_system()
+        self._previous = None
+
+    def _build_system(self):
+        disc = self.disc
+        system = CoupledSystem(disc.fe.V if disc.has_fe else None, comm=self.comm)
+        if disc.has_custom:
+            system.set_extra_nodes(disc.efg.n_owned, disc.efg.ghosts, disc.efg.ghost_owners)
+            for blocks in disc.pattern_couplings():
+                system.add_couplings(blocks)
+        system.finalize(self.fe_forms[2][0] if self.fe_forms[2] else None)
+        self.system = system
+        self.A = system.create_matrix()
+        self.b = system.create_vector()
+        self.du = system.create_vector()
+        self._setup_linear_solver()
+        self.dead_blocks = np.flatnonzero(disc.dead).astype(np.int32)[:, None]
+
     def _setup_linear_solver(self):
         ksp = PETSc.KSP().create(self.comm)
         ksp.setOperators(self.A)
@@ -190,7 +250,7 @@ class RigidPlasticSolver:
 
     def _check_dies_touch(self, dies, x):
         """Refuse fixed dies that do not touch the billet at the start (it would float)."""
-        boundary = x[self.fe_mesh.boundary_nodes]
+        boundary = x[self.disc.boundary_nodes]
         for die in dies:
             gap_now = die.signed_distance(boundary).min() if len(boundary) else np.inf
             gap_now = self.comm.allreduce(gap_now, op=MPI.MIN)
@@ -202,7 +262,7 @@ class RigidPlasticSolver:
 
     def check_die_reaches(self, die, stroke):
         """Raise if moving ``die`` does not reach the billet within ``stroke`` (mm)."""
-        x = self.fe_mesh.coordinates()[self.fe_mesh.boundary_nodes]
+        x = self.disc.coordinates()[self.disc.boundary_nodes]
         direction = die.velocity / np.linalg.norm(die.velocity)
         final = die.displacement + direction * stroke
         gap = die.signed_distance(x, final).min() if len(x) else np.inf
@@ -212,91 +272,182 @@ class RigidPlasticSolver:
                              f"it is still {gap:.4g} mm away")
 
     # -- state -------------------------------------------------------------------
+    def _u_blocks(self):
+        """(n_local blocks, 2) velocities: DOLFINx dofs then EFG parameters (local order)."""
+        parts = []
+        if self.u is not None:
+            parts.append(self.u.x.array.reshape(-1, 2))
+        if self.disc.has_custom:
+            parts.append(self.u_extra[self.disc.efg.local_to_global])
+        return np.vstack(parts) if len(parts) > 1 else parts[0]
+
     def _u_nodes(self):
-        return self.u.x.array.reshape(-1, 2)
+        """Velocities at the nodes of the view (interpolated at EFG nodes)."""
+        u = self._u_blocks()
+        return u if not self.disc.has_custom else self.disc.node_velocity(u)
 
-    def _set_hardening(self, strain):
-        self.forms.hardening.x.array[self.qp_dofs.ravel()] = self.material.hardening(strain).ravel()
+    def _u_contact(self, u=None):
+        """Velocities the contact constraints act on (boundary averages at EFG nodes)."""
+        u = self._u_blocks() if u is None else u
+        return u if not self.disc.has_custom else self.disc.contact_velocity(u)
 
-    def _nodal_flow_stress(self, strain, rate):
+    def _set_owned_velocity(self, fe_owned, extra_owned):
+        if self.u is not None:
+            self.u.x.array[: fe_owned.size] = fe_owned
+            self.u.x.scatter_forward()
+        if self.disc.has_custom:
+            self.u_extra = self.disc.efg.global_values(extra_owned.reshape(-1, 2))
+
+    def _set_hardening(self, strain_fe, strain_custom):
+        if self.forms is not None:
+            self.forms.hardening.x.array[self.qp_dofs.ravel()] = self.material.hardening(strain_fe).ravel()
+        self.custom_hardening = [self.material.hardening(a) for a in strain_custom]
+
+    def _nodal_flow_stress(self, strain_fe, rate_fe, strain_custom, rate_custom):
         """Cell-averaged flow stress lumped to nodes (MPa), consistent in parallel."""
-        sigma_cell = self.material.flow_stress(strain, rate).mean(axis=1)
-        cells = self.fe_mesh.cells[: self.fe_mesh.n_cells_owned]
-        sums = np.zeros((self.fe_mesh.n_local, 2))
-        np.add.at(sums[:, 0], cells.ravel(), np.repeat(sigma_cell[: len(cells)], 4))
-        np.add.at(sums[:, 1], cells.ravel(), 1.0)
-        sums = self.fe_mesh.sum_to_owners(sums)
+        disc = self.disc
+        sums = np.zeros((disc.n_local, 2))
+        if disc.has_fe and len(disc.fe_cells):
+            cells = disc.fe.cells[disc.fe_cells]
+            sigma = self.material.flow_stress(strain_fe[disc.fe_cells], rate_fe[disc.fe_cells]).mean(axis=1)
+            np.add.at(sums[:, 0], cells.ravel(), np.repeat(sigma, 4))
+            np.add.at(sums[:, 1], cells.ravel(), 1.0)
+        for part, strain, rate in zip(disc.parts, strain_custom, rate_custom):
+            if part["data"].n_cells:
+                sigma = self.material.flow_stress(strain, rate).mean(axis=1)
+                np.add.at(sums[:, 0], part["vertex_nodes"].ravel(), np.repeat(sigma, 4))
+                np.add.at(sums[:, 1], part["vertex_nodes"].ravel(), 1.0)
+        sums = disc.sum_to_owners(sums)
         return sums[:, 0] / np.maximum(sums[:, 1], 1.0)
 
+    def _custom_terms(self, u_blocks, need_vector=True, need_matrix=True):
+        """Kernel energy and (blocks, residual) / (blocks, tangent) lists of the custom cells."""
+        start = time.perf_counter()
+        energy, residuals, tangents, rates = 0.0, [], [], []
+        for part, hardening in zip(self.disc.parts, self.custom_hardening):
+            data = part["data"]
+            e, r, t, rate = self.kernel.evaluate(data, u_blocks, hardening, self.limiting_rate, self.alpha,
+                                                 need_vector, need_matrix)
+            energy += e
+            rates.append(rate)
+            if need_vector:
+                residuals.append((data.blocks, r))
+            if need_matrix:
+                tangents.append((data.blocks, t))
+        if len(self.dead_blocks):
+            # Inactive DOLFINx dofs of EFG-boundary vertices: the energy scale/2 |u|^2,
+            # identity rows that keep them at zero (see discretization).
+            scale = self.alpha * self.cell_size ** 2
+            u_dead = u_blocks[self.dead_blocks[:, 0]]
+            energy += 0.5 * scale * float(np.sum(u_dead ** 2))
+            if need_vector:
+                residuals.append((self.dead_blocks, scale * u_dead))
+            if need_matrix:
+                tangents.append((self.dead_blocks, np.broadcast_to(scale * np.eye(2), (len(self.dead_blocks), 2, 2))))
+        self._timers["efg_kernels"] += time.perf_counter() - start
+        return energy, residuals, tangents, rates
+
     def _energy(self):
-        local = sum(dolfinx.fem.assemble_scalar(f) for f in self.forms.energy)
-        total = self.comm.allreduce(local, op=MPI.SUM)
-        contact_energy, _, _ = self.contact.contributions(self._u_nodes(), need_matrix=False)
-        return total + self.comm.allreduce(contact_energy, op=MPI.SUM)
+        local = sum(dolfinx.fem.assemble_scalar(f) for f in self.fe_forms[0])
+        u_blocks = self._u_blocks()
+        if self.disc.has_custom:
+            local += self._custom_terms(u_blocks, need_vector=False, need_matrix=False)[0]
+            u_nodes = self.disc.contact_velocity(u_blocks)
+        else:
+            u_nodes = u_blocks
+        contact_energy, _, _ = self.contact.contributions(u_nodes, need_matrix=False)
+        return self.comm.allreduce(local + contact_energy, op=MPI.SUM)
 
     def _assemble_residual(self):
-        """Internal force (DOLFINx forms) plus contact/friction into ``self.b``.
+        """Internal force (DOLFINx forms + custom kernels) plus contact/friction into ``self.b``.
 
-        Returns the internal force at owned nodes (the reactions) and the
-        contact tangent blocks at the same velocity, for the Newton matrix.
+        Returns the custom and contact tangent blocks at the same velocity,
+        for the Newton matrix.
         """
-        self.system.assemble_vector(self.b, self.forms.residual)
-        internal = self.b.getArray(readonly=True)[: 2 * self.fe_mesh.n_owned].reshape(-1, 2).copy()
+        start = time.perf_counter()
+        u_blocks = self._u_blocks()
+        custom_tangents, residuals = [], []
+        if self.disc.has_custom:
+            _, residuals, custom_tangents, _ = self._custom_terms(u_blocks)
+        self.system.assemble_vector(self.b, self.fe_forms[1], residuals)
         self.internal_norm = self.b.norm()
-        _, residuals, tangents = self.contact.contributions(self._u_nodes())
+        _, residuals, tangents = self.contact.contributions(self._u_contact(u_blocks))
+        if self.disc.has_custom:
+            residuals, tangents = self.disc.expand(residuals), self.disc.expand(tangents, matrix=True)
         self.system.add_vector_entries(self.b, residuals)
         self.b.assemble()
-        return internal, tangents
+        self._timers["assembly"] += time.perf_counter() - start
+        return custom_tangents + tangents
 
-    def _reactions(self, internal):
-        reactions = np.zeros((self.fe_mesh.n_local, 2))
-        reactions[: self.fe_mesh.n_owned] = internal
-        return reactions
+    def _assemble_matrix(self, tangents):
+        start = time.perf_counter()
+        self.system.assemble_matrix(self.A, self.fe_forms[2], tangents)
+        self._timers["assembly"] += time.perf_counter() - start
 
     def residual_and_tangent(self):
-        """Total residual and Newton tangent at the current velocity ``self.u``.
+        """Total residual and Newton tangent at the current velocity.
 
         For checks (finite differences, symmetry); uses the current contact
         state, hardening and friction state. Returns (residual copy, matrix).
         """
-        self.contact.prepare(self.fe_mesh.coordinates())
-        _, tangents = self._assemble_residual()
+        self.contact.prepare(self.disc.coordinates())
+        tangents = self._assemble_residual()
         residual = self.b.copy()
-        self.system.assemble_matrix(self.A, self.forms.jacobian, tangents)
+        self._assemble_matrix(tangents)
         return residual, self.A
+
+    def set_velocity(self, owned_values):
+        """Set the unknowns from a combined vector's owned values (FE dofs, then EFG parameters)."""
+        n = 2 * self.system.n_fe_owned
+        owned_values = np.asarray(owned_values, dtype=float)
+        self._set_owned_velocity(owned_values[:n], owned_values[n:])
+
+    def get_velocity(self):
+        """Owned unknowns as one array (FE dofs, then EFG parameters), the layout of ``self.b``."""
+        fe = self.u.x.array[: 2 * self.system.n_fe_owned] if self.u is not None else np.zeros(0)
+        ex = np.zeros(0)
+        if self.disc.has_custom:
+            efg = self.disc.efg
+            ex = self.u_extra[efg.start:efg.end].ravel()
+        return np.concatenate([fe, ex])
 
     def prepare_step_state(self):
         """Hardening and friction state of the step's start (as :meth:`advance` sets them)."""
-        self._set_hardening(self.effective_strain)
-        self.contact.set_friction_state(self._nodal_flow_stress(self.effective_strain, self.effective_rate),
+        self._set_hardening(self.effective_strain, self.custom_strain)
+        self.contact.set_friction_state(self._nodal_flow_stress(self.effective_strain, self.effective_rate,
+                                                                self.custom_strain, self.custom_rate),
                                         self.friction_velocity)
 
     # -- Newton ------------------------------------------------------------------
     def newton(self):
-        """Solve eq. 18 at the current configuration; returns (iterations, reactions)."""
+        """Solve eq. 18 at the current configuration; returns (iterations, die node forces)."""
         s = self.settings
         speed = np.linalg.norm(self.reference_die.velocity)
-        self.contact.prepare(self.fe_mesh.coordinates())
+        self.contact.prepare(self.disc.coordinates())
         correction = np.inf
         for iteration in range(1, s.max_iterations + 1):
-            internal, tangents = self._assemble_residual()
+            tangents = self._assemble_residual()
             residual_norm = self.b.norm()
             if not np.isfinite(residual_norm):
                 raise _StepFailed("non-finite residual")
-            violation = self.contact.constraint_violation(self._u_nodes())
+            u_nodes = self._u_contact()
+            violation = self.contact.constraint_violation(u_nodes)
             converged = (correction <= s.velocity_tolerance * speed
                          and residual_norm <= s.residual_tolerance * max(self.internal_norm, 1e-300)
                          and violation <= s.constraint_tolerance * speed)
             if converged:
-                if self.contact.release_tensile(self._reactions(internal)):
-                    self.contact.prepare(self.fe_mesh.coordinates())
+                reactions = self.contact.die_node_forces(u_nodes)
+                if self.contact.release_tensile(reactions):
+                    self.contact.prepare(self.disc.coordinates())
                     correction = np.inf
                     continue
-                return iteration - 1, self._reactions(internal)
-            self.system.assemble_matrix(self.A, self.forms.jacobian, tangents)
+                return iteration - 1, reactions
+            self._assemble_matrix(tangents)
             self.b.scale(-1.0)
+            start = time.perf_counter()
             self.ksp.setOperators(self.A)
             self.ksp.solve(self.b, self.du)
+            self._timers["solve"] += time.perf_counter() - start
             reason = self.ksp.getConvergedReason()
             if reason < 0:
                 raise _StepFailed(f"linear solve failed (PETSc reason {reason}): singular tangent; "
@@ -305,21 +456,19 @@ class RigidPlasticSolver:
             correction = step * self.du.norm(PETSc.NormType.NORM_INFINITY)
             if not np.isfinite(correction):
                 raise _StepFailed("non-finite velocity correction")
-            self.contact.update_multipliers(self._u_nodes())
+            self.contact.update_multipliers(self._u_contact())
         raise _StepFailed(f"no convergence in {s.max_iterations} iterations "
                           f"(residual {residual_norm:.3e}, correction {correction:.3e} mm/s)")
 
     def _line_search(self):
         """Backtracking on the energy-rate functional; applies s * du to u, returns s."""
-        du_fe, _ = self.system.owned_views(self.du)
-        n = du_fe.size
-        u_owned = self.u.x.array[:n].copy()
+        du = self.du.getArray(readonly=True)
+        u0 = self.get_velocity()
         slope = -self.b.dot(self.du)  # b holds -r, so r . du = -(b . du)
         energy0 = self._energy()
         step = 1.0
         for _ in range(8):
-            self.u.x.array[:n] = u_owned + step * du_fe
-            self.u.x.scatter_forward()
+            self.set_velocity(u0 + step * du)
             energy = self._energy()
             if np.isfinite(energy) and energy <= energy0 + 1e-4 * step * slope + 1e-14 * abs(energy0):
                 return step
@@ -327,22 +476,30 @@ class RigidPlasticSolver:
         return step * 2.0
 
     # -- stepping ----------------------------------------------------------------
-    def _solve_at(self, x, strain, displacement_dies):
+    def _solve_at(self, x, strain_fe, strain_custom, displacement_dies):
         for die, d in zip(self.contact.dies, displacement_dies):
             die.displacement = d
-        self.fe_mesh.set_coordinates(x)
+        self.disc.set_coordinates(x)
         self.contact.update_normals(x)
-        self._set_hardening(strain)
+        self._set_hardening(strain_fe, strain_custom)
+        if self.disc.has_custom:
+            start = time.perf_counter()
+            self.disc.update(constrained_edges=self._constrained_edges())
+            self._timers["shape_functions"] += time.perf_counter() - start
+            if not self.system.covers(self.disc.required_couplings()):
+                u = self.get_velocity()
+                self._build_system()
+                self.set_velocity(u)
         return self.newton()
 
     def advance(self, dt):
         """One step of length ``dt`` (s) with cut-back; returns the :class:`StepRecord`."""
         dies = self.contact.dies
-        x0 = self.fe_mesh.coordinates()
+        x0 = self.disc.coordinates()
         d0 = [die.displacement.copy() for die in dies]
-        u0 = self.u.x.array.copy()
+        u0 = self.get_velocity()
         contact0 = self.contact.state()
-        strain0 = self.effective_strain
+        strain0 = (self.effective_strain, self.custom_strain)
         cutbacks = 0
         while True:
             try:
@@ -350,10 +507,10 @@ class RigidPlasticSolver:
                 break
             except _StepFailed as failure:
                 cutbacks += 1
-                self.fe_mesh.set_coordinates(x0)
+                self.disc.set_coordinates(x0)
                 for die, d in zip(dies, d0):
                     die.displacement = d.copy()
-                self.u.x.array[:] = u0
+                self.set_velocity(u0)
                 self.contact.restore(contact0)
                 if cutbacks > self.settings.max_cutbacks:
                     raise NewtonDivergedError(
@@ -367,31 +524,35 @@ class RigidPlasticSolver:
 
     def _advance_once(self, dt, x0, d0, strain0):
         dies = self.contact.dies
+        strain_fe0, strain_custom0 = strain0
         self.prepare_step_state()
-        iterations, reactions = self._solve_at(x0, strain0, d0)
-        rate0 = self._rate()
-        rate = rate0
+        iterations, reactions = self._solve_at(x0, strain_fe0, strain_custom0, d0)
+        rate_fe0, rate_custom0 = self._rates()
+        rate_fe, rate_custom = rate_fe0, rate_custom0
         load_stroke = self._stroke_of(d0)
         v = self._u_nodes().copy()
-        previous, self._previous = self._previous, (v.copy(), rate0.copy(), dt)
+        previous, self._previous = self._previous, (v.copy(), rate_fe0.copy(), [r.copy() for r in rate_custom0], dt)
         if self.settings.time_integration == "ab2" and previous is not None:
             # Adams-Bashforth 2 on the nodal trajectories and the strain, variable step.
-            v_prev, rate_prev, dt_prev = previous
+            v_prev, rate_fe_prev, rate_custom_prev, dt_prev = previous
             w = 0.5 * dt / dt_prev
             v = (1.0 + w) * v - w * v_prev
-            rate = (1.0 + w) * rate0 - w * rate_prev
+            rate_fe = (1.0 + w) * rate_fe0 - w * rate_fe_prev
+            rate_custom = [(1.0 + w) * a - w * b for a, b in zip(rate_custom0, rate_custom_prev)]
         forces = self.contact.die_forces(reactions)
         x1 = x0 + dt * v
         for die, d in zip(dies, d0):
             die.displacement = d + dt * die.velocity
-        self.fe_mesh.set_coordinates(x1)
-        self.effective_strain = strain0 + dt * rate
-        self.effective_rate = rate0
+        self.disc.set_coordinates(x1)
+        self.effective_strain = strain_fe0 + dt * rate_fe
+        self.custom_strain = [a + dt * r for a, r in zip(strain_custom0, rate_custom)]
+        self.effective_rate = rate_fe0
+        self.custom_rate = rate_custom0
         self.time += dt
         # Nodes reaching a die become contact nodes (fold-over), put on the die surface.
-        x1 = self.contact.capture(x1)
+        x1 = self.contact.capture(self.disc.coordinates())
         self.contact.refresh_active_ghosts()
-        self.fe_mesh.set_coordinates(x1)
+        self.disc.set_coordinates(x1)
         self.total_iterations += iterations
         k = self.contact.dies.index(self.reference_die)
         direction = self.reference_die.velocity / np.linalg.norm(self.reference_die.velocity)
@@ -399,9 +560,24 @@ class RigidPlasticSolver:
                           iterations=iterations, dt=dt, volume=self.volume(),
                           contact_nodes=self.contact.active_counts())
 
-    def _rate(self):
-        rate = self.forms.rate_expression.eval(self.cells_all)
-        return rate.reshape(len(self.cells_all), 4)
+    def _constrained_edges(self):
+        """Boundary edges whose two nodes share a die's contact or a symmetry plane."""
+        edges = self.disc.boundary_edges
+        mask = np.zeros(len(edges), dtype=bool)
+        for active in self.contact.die_active + self.contact.plane_nodes:
+            mask |= active[edges[:, 0]] & active[edges[:, 1]]
+        return mask
+
+    def _rates(self):
+        """Effective strain rates (1/s) at the FE and custom quadrature points."""
+        rate_fe = np.zeros_like(self.effective_strain)
+        if self.forms is not None and len(self.disc.fe_cells):
+            cells = self.disc.fe_cells
+            rate_fe[cells] = self.forms.rate_expression.eval(cells).reshape(len(cells), 4)
+        rate_custom = []
+        if self.disc.has_custom:
+            rate_custom = self._custom_terms(self._u_blocks(), need_vector=False, need_matrix=False)[3]
+        return rate_fe, rate_custom
 
     def _stroke_of(self, displacements):
         k = self.contact.dies.index(self.reference_die)
@@ -413,7 +589,17 @@ class RigidPlasticSolver:
 
     def volume(self) -> float:
         """Billet volume: mm^2 (per mm depth) in plane strain, mm^3 in axisymmetry."""
-        return self.fe_mesh.assemble_scalar(self.volume_form)
+        local = self.disc.custom_volume(self.axisymmetric)
+        if self.volume_form is not None:
+            local += dolfinx.fem.assemble_scalar(self.volume_form)
+        return self.comm.allreduce(local, op=MPI.SUM)
+
+    def timings(self) -> dict:
+        """Accumulated wall time (s): ``assembly`` (residual and matrix, including the
+        kernels), ``solve`` (LU), ``shape_functions`` (supports, neighbour search,
+        moment matrices, shape data), ``efg_kernels`` (kernel evaluations, also in
+        line-search energies)."""
+        return dict(self._timers)
 
     def run(self, stroke: float, step: float, callback=None):
         """Advance the reference die by ``stroke`` mm in steps of ``step`` mm.

@@ -22,6 +22,7 @@ calls of the package live in this module and in :mod:`dolfinx_efg.fe_mesh`.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -37,15 +38,23 @@ class CoupledSystem:
     """PETSc matrix/vector layout ``[DOLFINx FE dofs | extra dofs]``.
 
     Args:
-        V: the DOLFINx vector P1 space of the retained FE region (block size 2).
+        V: the DOLFINx vector P1 space of the retained FE region (block size
+            2), or None when there is no FE region (full EFG).
+        comm: communicator, needed only when ``V`` is None.
     """
 
-    def __init__(self, V):
-        if V.dofmap.index_map_bs != BS:
+    def __init__(self, V, comm=None):
+        if V is not None and V.dofmap.index_map_bs != BS:
             raise ValueError("CoupledSystem needs a vector space with block size 2")
         self.V = V
-        self.comm = V.mesh.comm
-        self.fe_map = V.dofmap.index_map
+        if V is None:
+            if comm is None:
+                raise ValueError("CoupledSystem without an FE space needs comm")
+            self.comm = comm
+            self.fe_map = _cpp.common.IndexMap(comm, 0, np.zeros(0, np.int64), np.zeros(0, np.int32))
+        else:
+            self.comm = V.mesh.comm
+            self.fe_map = V.dofmap.index_map
         self.n_fe_owned = self.fe_map.size_local
         self.n_fe_local = self.n_fe_owned + self.fe_map.num_ghosts
         self._extra = (0, np.zeros(0, np.int64), np.zeros(0, np.int32))
@@ -91,37 +100,50 @@ class CoupledSystem:
 
         Args:
             jacobian_form: a compiled DOLFINx bilinear form on V x V whose
-                cell pattern covers the FE block.
+                cell pattern covers the FE block (None without FE region).
         """
         self._check_open()
         comm = self.comm
+        self._jacobian_form = jacobian_form
         n_ex_owned, ex_ghosts, ex_owners = self._extra
         self.extra_map = _cpp.common.IndexMap(comm, n_ex_owned, ex_ghosts, ex_owners)
         self.n_extra_owned = n_ex_owned
         self.n_extra_local = n_ex_owned + ex_ghosts.size
         self.n_local = self.n_fe_local + self.n_extra_local
 
-        p00 = dolfinx.fem.create_sparsity_pattern(jacobian_form)
+        if jacobian_form is None:
+            p00 = _cpp.la.SparsityPattern(comm, [self.fe_map, self.fe_map], [BS, BS])
+        else:
+            p00 = dolfinx.fem.create_sparsity_pattern(jacobian_form)
         p01 = _cpp.la.SparsityPattern(comm, [self.fe_map, self.extra_map], [BS, BS])
         p10 = _cpp.la.SparsityPattern(comm, [self.extra_map, self.fe_map], [BS, BS])
         p11 = _cpp.la.SparsityPattern(comm, [self.extra_map, self.extra_map], [BS, BS])
         blocks = (p00, p01), (p10, p11)
         nfe = self.n_fe_local
         for element_blocks in self._couplings:
-            k = element_blocks.shape[1]
-            rows = np.repeat(element_blocks, k, axis=1).ravel()
-            cols = np.tile(element_blocks, (1, k)).ravel()
-            if rows.size and (rows.min() < 0 or rows.max() >= self.n_local):
+            if element_blocks.min() < 0 or element_blocks.max() >= self.n_local:
                 raise IndexError("coupling block index outside the local [FE | extra] range")
-            for a, row_in in enumerate((rows < nfe, rows >= nfe)):
-                for b, col_in in enumerate((cols < nfe, cols >= nfe)):
-                    sel = row_in & col_in
-                    if np.any(sel):
-                        blocks[a][b].insert(rows[sel] - a * nfe, cols[sel] - b * nfe)
+        self._declared = self._coupling_matrix(self._couplings)
+        # SparsityPattern.insert(rows, cols) adds the whole rows x cols product, so
+        # the declared couplings go in row by row (split into the four blocks).
+        indptr, indices = self._declared.indptr, self._declared.indices.astype(np.int32)
+        if self.V is not None:
+            for i in np.flatnonzero(np.diff(indptr)):
+                cols = indices[indptr[i]:indptr[i + 1]]
+                a = int(i >= nfe)
+                row = np.array([i - a * nfe], dtype=np.int32)
+                fe_cols, ex_cols = cols[cols < nfe], cols[cols >= nfe] - nfe
+                if fe_cols.size:
+                    blocks[a][0].insert(row, fe_cols)
+                if ex_cols.size:
+                    blocks[a][1].insert(row, ex_cols)
         p11.insert_diagonal(np.arange(self.n_extra_local, dtype=np.int32))
         maps = [(self.fe_map, BS), (self.extra_map, BS)]
-        self.pattern = _cpp.la.SparsityPattern(comm, [[p00, p01], [p10, p11]], [maps, maps],
-                                               [[BS, BS], [BS, BS]])
+        if self.V is None:
+            self.pattern = self._extra_only_pattern()
+        else:
+            self.pattern = _cpp.la.SparsityPattern(comm, [[p00, p01], [p10, p11]], [maps, maps],
+                                                   [[BS, BS], [BS, BS]])
         self.pattern.assemble()
         self.lgmap = PETSc.LGMap().create(self._local_to_global(), bsize=1, comm=comm)
         # Index sets of the FE and extra blocks in the combined local numbering.
@@ -130,6 +152,48 @@ class CoupledSystem:
                                                 comm=PETSc.COMM_SELF)
         self.fe_local_dofs = np.arange(BS * nfe, dtype=PETSc.IntType)
         self._finalized = True
+
+    def _extra_only_pattern(self):
+        """Scalar (block size 1) pattern of the extra block alone (no FE region).
+
+        DOLFINx 0.5.2's nested constructor fails (bad_alloc) without an FE
+        block, so the unrolled dof-level pattern is built directly.
+        """
+        n_own, ghosts, owners = self._extra
+        dof_ghosts = (BS * ghosts[:, None] + np.arange(BS)).ravel()
+        dof_map = _cpp.common.IndexMap(self.comm, BS * n_own, dof_ghosts.astype(np.int64),
+                                       np.repeat(owners, BS).astype(np.int32))
+        pattern = _cpp.la.SparsityPattern(self.comm, [dof_map, dof_map], [1, 1])
+        indptr, indices = self._declared.indptr, self._declared.indices
+        for i in np.flatnonzero(np.diff(indptr)):
+            cols = (BS * indices[indptr[i]:indptr[i + 1], None] + np.arange(BS)).ravel().astype(np.int32)
+            pattern.insert(BS * i + np.arange(BS, dtype=np.int32), cols)
+        pattern.insert_diagonal(np.arange(BS * (n_own + ghosts.size), dtype=np.int32))
+        return pattern
+
+    def _coupling_matrix(self, block_lists):
+        """Boolean CSR (n_local x n_local) of the block couplings in ``block_lists``."""
+        rows, cols = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+        for blocks in block_lists:
+            blocks = np.asarray(blocks, dtype=np.int64)
+            k = blocks.shape[1]
+            rows.append(np.repeat(blocks, k, axis=1).ravel())
+            cols.append(np.tile(blocks, (1, k)).ravel())
+        r, c = np.concatenate(rows), np.concatenate(cols)
+        m = scipy.sparse.csr_matrix((np.ones(r.size, bool), (r, c)), shape=(self.n_local, self.n_local))
+        m.sum_duplicates()
+        return m
+
+    def covers(self, block_lists) -> bool:
+        """True on all ranks if every coupling in ``block_lists`` was declared (collective).
+
+        Couplings inside the DOLFINx FE block pattern are not tracked; pass only
+        custom couplings (EFG cells, interface cells, meshless contact rows).
+        """
+        self._check_finalized()
+        needed = self._coupling_matrix(block_lists)
+        missing = needed - needed.multiply(self._declared)
+        return self.comm.allreduce(int(missing.count_nonzero()), op=MPI.SUM) == 0
 
     def _local_to_global(self) -> np.ndarray:
         """Global dof of every combined local dof, order [FE own, FE ghost, ex own, ex ghost]."""
@@ -161,6 +225,23 @@ class CoupledSystem:
         self._check_finalized()
         A = _cpp.la.petsc.create_matrix(self.comm, self.pattern)
         A.setLGMap(self.lgmap, self.lgmap)
+        if self.comm.allreduce(self._declared.nnz, op=MPI.MAX):   # collective: A.assemble() below
+            # PETSc squeezes preallocated entries never set out of the structure at
+            # the first final assembly. The declared couplings include a margin not
+            # used yet, so every entry of the pattern is pinned once now: the FE
+            # block by a DOLFINx assembly, the couplings by explicit zeros.
+            if self._jacobian_form is not None:
+                Asub = A.getLocalSubMatrix(self.is_fe, self.is_fe)
+                form = self._jacobian_form
+                _cpp.fem.petsc.assemble_matrix(Asub, form, _cpp.fem.pack_constants(form),
+                                               _cpp.fem.pack_coefficients(form), [], True)
+                A.restoreLocalSubMatrix(self.is_fe, self.is_fe, Asub)
+            dof_pattern = scipy.sparse.kron(self._declared, np.ones((BS, BS), bool), format="csr")
+            A.setValuesLocalCSR(dof_pattern.indptr.astype(PETSc.IntType),
+                                dof_pattern.indices.astype(PETSc.IntType),
+                                np.zeros(dof_pattern.nnz, dtype=PETSc.ScalarType), addv=PETSc.InsertMode.ADD_VALUES)
+            A.assemble()
+            A.zeroEntries()
         return A
 
     def create_vector(self) -> PETSc.Vec:
@@ -187,11 +268,12 @@ class CoupledSystem:
                 block indices, values (n, 2k, 2k) dense element matrices.
         """
         A.zeroEntries()
-        Asub = A.getLocalSubMatrix(self.is_fe, self.is_fe)
-        for form in forms:
-            _cpp.fem.petsc.assemble_matrix(Asub, form, _cpp.fem.pack_constants(form),
-                                           _cpp.fem.pack_coefficients(form), [], True)
-        A.restoreLocalSubMatrix(self.is_fe, self.is_fe, Asub)
+        if forms:
+            Asub = A.getLocalSubMatrix(self.is_fe, self.is_fe)
+            for form in forms:
+                _cpp.fem.petsc.assemble_matrix(Asub, form, _cpp.fem.pack_constants(form),
+                                               _cpp.fem.pack_coefficients(form), [], True)
+            A.restoreLocalSubMatrix(self.is_fe, self.is_fe, Asub)
         for blocks, values in extra:
             self.add_matrix_entries(A, blocks, values)
         A.assemble()
@@ -218,11 +300,12 @@ class CoupledSystem:
             extra: iterable of ``(blocks, values)`` with values (n, 2k).
         """
         b.zeroEntries()
-        fe_local = np.zeros(BS * self.n_fe_local)
-        for form in forms:
-            _cpp.fem.assemble_vector(fe_local, form, _cpp.fem.pack_constants(form),
-                                     _cpp.fem.pack_coefficients(form))
-        b.setValuesLocal(self.fe_local_dofs, fe_local, addv=PETSc.InsertMode.ADD_VALUES)
+        if forms:
+            fe_local = np.zeros(BS * self.n_fe_local)
+            for form in forms:
+                _cpp.fem.assemble_vector(fe_local, form, _cpp.fem.pack_constants(form),
+                                         _cpp.fem.pack_coefficients(form))
+            b.setValuesLocal(self.fe_local_dofs, fe_local, addv=PETSc.InsertMode.ADD_VALUES)
         self.add_vector_entries(b, extra)
         b.assemble()
 

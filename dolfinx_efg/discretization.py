@@ -1,0 +1,532 @@
+"""Which dofs exist, which cells integrate what, and the node-level view.
+
+A :class:`Discretization` holds up to three parts of one billet:
+
+* the **retained FE region**: a DOLFINx mesh (:class:`FEMesh`) whose FE cells
+  are integrated by the UFL forms; after a conversion it also holds the
+  interface cells, tagged so that the FE forms skip them;
+* the **EFG region** (:class:`dolfinx_efg.efg.EFGRegion`): meshless nodes,
+  the extra dofs of the PETSc system, integrated on background cells by
+  :mod:`dolfinx_efg.kernels`;
+* **interface cells** (:mod:`dolfinx_efg.interface`), integrated by the same
+  kernel with the ramp shape functions of eq. 4.
+
+Which nodes carry which dofs (issue 4's rule, :func:`regions.classify_layers`):
+FE-only vertices are DOLFINx dofs; EFG nodes (vertices of converting and
+connective cells) are extra dofs; an EFG node that is also a vertex of an
+interface cell (the EFG boundary, R = 1) stays a vertex of the DOLFINx mesh,
+but its DOLFINx dof is *inactive*: it gets an identity row and column, no
+form touches it, and its coordinates follow the EFG node (its "twin").
+
+The node-level view: node ``i`` is the combined local block ``i`` of
+:class:`dolfinx_efg.system.CoupledSystem` (``[FE local | EFG local]``); the
+velocity *at* node i is ``sum_a w[i, a] u[blocks[i, a]]`` (identity for FE
+nodes, MLS weights phi_J(x_I) for EFG nodes, eq. 6). Contact, friction,
+boundary weights and the Lagrangian update all work on this view, so they are
+the same code for FE and EFG nodes. Inactive DOLFINx dofs are no nodes of the
+view (not owned, not on the boundary).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+from mpi4py import MPI
+
+import dolfinx
+
+from . import kernels
+from .efg import DEFAULT_ALPHA_SCALE, DEFAULT_EFG_QUADRATURE_DEGREE, EFGRegion
+from .fe_mesh import FEMesh
+from .interface import interface_shape_rows
+from .regions import CellType, classify_layers
+
+__all__ = ["Discretization", "FE_TAG", "INTERFACE_TAG", "PATTERN_RADIUS_MARGIN"]
+
+FE_TAG, INTERFACE_TAG = 1, 2
+#: Couplings are declared for supports this much larger than the current
+#: ones, so nodes can move for many steps before the pattern must be rebuilt.
+PATTERN_RADIUS_MARGIN = 1.3
+
+
+def _gather_mesh(fe: FEMesh):
+    """Replicate the owned nodes and cells of ``fe`` on every rank (global node ids).
+
+    Returns (coordinates (n, 2), cells (n_cells, 4), cell owner rank, node owner
+    starts (size + 1), global id of each local dof block).
+    """
+    comm = fe.comm
+    imap = fe.V.dofmap.index_map
+    global_of_local = imap.local_to_global(np.arange(fe.n_local, dtype=np.int32)).astype(np.int64)
+    x = fe.coordinates()
+    coords = np.vstack(comm.allgather(x[: fe.n_owned]))
+    owned_cells = fe.cells[: fe.n_cells_owned]
+    cell_lists = comm.allgather(global_of_local[owned_cells])
+    cells = np.vstack(cell_lists) if cell_lists else np.zeros((0, 4), np.int64)
+    owner = np.concatenate([np.full(len(c), r, np.int32) for r, c in enumerate(cell_lists)])
+    starts = np.concatenate([[0], np.cumsum(comm.allgather(fe.n_owned))])
+    return coords, cells, owner, starts, global_of_local
+
+
+def _edge_keys(a, b, n):
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    return lo.astype(np.int64) * n + hi
+
+
+class Discretization:
+    """FE dofs, EFG nodes, integration cells and the node view (see module doc).
+
+    Use the constructors :meth:`finite_element`, :meth:`element_free`,
+    :meth:`coupled`.
+    """
+
+    def __init__(self, comm, fe=None, fe_tags=None, efg=None, dead_twin=None, interface_cells=None,
+                 interface_vertices=None, boundary=None, efg_cell_owner_edges=None):
+        self.comm = comm
+        self.fe = fe
+        self.fe_tags = fe_tags
+        self.efg = efg
+        self.n_fe_local = fe.n_local if fe is not None else 0
+        self.n_fe_owned = fe.n_owned if fe is not None else 0
+        self.n_efg = efg.n if efg is not None else 0
+        self.n_local = self.n_fe_local + self.n_efg
+        self.dead_twin = (np.full(self.n_fe_local, -1, np.int64) if dead_twin is None
+                          else np.asarray(dead_twin, np.int64))
+        self.dead = self.dead_twin >= 0
+        owned = np.zeros(self.n_local, dtype=bool)
+        owned[: self.n_fe_owned] = True
+        owned[: self.n_fe_local] &= ~self.dead
+        if efg is not None:
+            owned[self.n_fe_local: self.n_fe_local + efg.n_owned] = True
+        #: Nodes of the view this rank owns (each physical node is owned once).
+        self.owned = owned
+        #: Owned DOLFINx cells integrated by the FE forms.
+        if fe is None:
+            self.fe_cells = np.zeros(0, np.int32)
+        elif fe_tags is None:
+            self.fe_cells = np.arange(fe.n_cells_owned, dtype=np.int32)
+        else:
+            self.fe_cells = fe_tags.indices[fe_tags.values == FE_TAG].astype(np.int32)
+            self.fe_cells = self.fe_cells[self.fe_cells < fe.n_cells_owned]
+        self.interface_cells = (np.zeros(0, np.int32) if interface_cells is None
+                                else np.asarray(interface_cells, np.int32))
+        self.interface_vertices = (np.zeros((0, 4), np.int32) if interface_vertices is None
+                                   else np.asarray(interface_vertices, np.int32))
+        edges, edge_owned = boundary if boundary is not None else (fe.boundary_edges, fe.boundary_edge_owned)
+        self.boundary_edges = np.asarray(edges, np.int32).reshape(-1, 2)
+        self.boundary_edge_owned = np.asarray(edge_owned, bool)
+        self.boundary_nodes = np.zeros(self.n_local, dtype=bool)
+        self.boundary_nodes[self.boundary_edges.ravel()] = True
+        self.node_blocks = np.arange(self.n_local, dtype=np.int32)[:, None]
+        self.node_weights = np.ones((self.n_local, 1))
+        self.node_weights[: self.n_fe_local][self.dead] = 0.0
+        self.contact_blocks, self.contact_weights = self.node_blocks, self.node_weights
+        self.parts = []          # custom integration parts, set by update()
+        self.quadrature_points_per_cell = 0
+        if efg is not None:
+            self.quadrature_points_per_cell = efg.n_points
+        #: Set by the solver: shape-data weights then include 2 pi r.
+        self.axisymmetric = False
+
+    # -- constructors -----------------------------------------------------------
+    @classmethod
+    def finite_element(cls, fe: FEMesh):
+        """All cells FE: the plain DOLFINx discretisation (no EFG cost)."""
+        return cls(fe.comm, fe=fe)
+
+    @classmethod
+    def element_free(cls, fe: FEMesh, alpha_scale=DEFAULT_ALPHA_SCALE,
+                     quadrature_degree=DEFAULT_EFG_QUADRATURE_DEGREE):
+        """Every node of ``fe`` an EFG node, every cell a background cell (full EFG)."""
+        everything = np.ones(fe.n_cells_owned, dtype=bool)
+        return cls.coupled(fe, everything, alpha_scale, quadrature_degree)
+
+    @classmethod
+    def coupled(cls, fe: FEMesh, converting, alpha_scale=DEFAULT_ALPHA_SCALE,
+                quadrature_degree=DEFAULT_EFG_QUADRATURE_DEGREE):
+        """Convert the owned cells flagged in ``converting`` (paper Fig. 3).
+
+        Converting cells plus one connective layer leave the DOLFINx mesh and
+        become background cells; their vertices become EFG nodes; the next
+        layer are interface cells. The DOLFINx mesh is rebuilt from the
+        retained cells on the current geometry.
+
+        Args:
+            fe: FE mesh of the current configuration.
+            converting: (n_cells_owned,) bool.
+            alpha_scale, quadrature_degree: EFG settings (see :class:`EFGRegion`).
+        Returns:
+            (:class:`Discretization`, :class:`regions.LayerClassification` of the
+            gathered global mesh, dict of maps old -> new used for state transfer).
+        """
+        comm = fe.comm
+        coords, cells, owner, starts, global_of_local = _gather_mesh(fe)
+        n_nodes = len(coords)
+        converting = np.asarray(converting, dtype=bool)
+        mask = np.concatenate(comm.allgather(converting))
+        layers = classify_layers(cells, n_nodes, mask)
+        efg_nodes = layers.efg_nodes
+        efg_id = np.full(n_nodes, -1, np.int64)
+        efg_id[efg_nodes] = np.arange(np.count_nonzero(efg_nodes))
+        efg_starts = np.array([np.count_nonzero(efg_nodes[: s]) for s in starts], np.int64)
+        background = (layers.cell_type >= CellType.CONNECTIVE)
+        my = owner == comm.rank
+        efg = EFGRegion(comm, coords[efg_nodes], efg_starts, efg_id[cells[background & my]],
+                        alpha_scale, quadrature_degree)
+        # Supports reaching across the interface layer: vertices of connective cells.
+        near_interface = np.zeros(n_nodes, dtype=bool)
+        near_interface[cells[layers.cell_type == CellType.CONNECTIVE].ravel()] = True
+        efg.interface_nodes[:] = near_interface[efg_nodes] & layers.efg_boundary_nodes.any()
+        efg.update_radii()
+
+        retained_global = np.flatnonzero(layers.retained_cells)
+        my_first = np.flatnonzero(my)[0] if np.any(my) else 0
+        local_retained = (np.flatnonzero(layers.retained_cells & my) - my_first).astype(np.int32)
+        maps = {"global_of_local": global_of_local, "efg_id": efg_id, "layers": layers,
+                "old_cell_of_new": None, "old_dof_of_new": None, "background_old_cells":
+                (np.flatnonzero(background & my) - my_first).astype(np.int32)}
+        any_retained = comm.allreduce(len(retained_global), op=MPI.MAX) > 0
+        # Background-cell edges (global EFG ids), replicated: which are billet boundary.
+        bg_cells = efg_id[cells[background]]
+        bg_owner = owner[background]
+        bg_edges = np.stack([bg_cells, np.roll(bg_cells, -1, axis=1)], axis=2).reshape(-1, 2)
+        bg_edge_owner = np.repeat(bg_owner, 4)
+        n_efg = efg.n
+        bg_keys = _edge_keys(bg_edges[:, 0], bg_edges[:, 1], n_efg)
+        unique, counts = np.unique(bg_keys, return_counts=True)
+        once = np.isin(bg_keys, unique[counts == 1])
+
+        if not any_retained:
+            edges = efg.global_to_local[bg_edges[once]]      # view index = local EFG index
+            disc = cls(comm, efg=efg, boundary=(edges, bg_edge_owner[once] == comm.rank))
+            # The communicator belongs to the DOLFINx mesh: keep it alive.
+            disc.parent = fe
+            return disc, layers, maps
+
+        sub, cell_map, _, geom_map = dolfinx.mesh.create_submesh(fe.mesh, 2, local_retained)
+        sub_fe = FEMesh(sub)
+        parent_dof_of_geom = np.empty(len(fe.mesh.geometry.x), np.int64)
+        parent_dof_of_geom[fe.dof_to_geom] = np.arange(fe.n_local)
+        old_dof = parent_dof_of_geom[np.asarray(geom_map)[sub_fe.dof_to_geom]]
+        old_global = global_of_local[old_dof]
+        dead_twin = efg_id[old_global]
+        cell_map = np.asarray(cell_map, np.int32)[: sub_fe.n_cells_local]
+        old_type = layers.cell_type[my_first + cell_map[: sub_fe.n_cells_owned]] if np.any(my) else \
+            np.zeros(0, np.int8)
+        tags_values = np.where(old_type == CellType.INTERFACE, INTERFACE_TAG, FE_TAG).astype(np.int32)
+        tag_cells = np.arange(sub_fe.n_cells_owned, dtype=np.int32)
+        tags = dolfinx.mesh.meshtags(sub, 2, tag_cells, tags_values)
+        interface_cells = tag_cells[tags_values == INTERFACE_TAG]
+        n_sub = sub_fe.n_local
+        block_of_efg = n_sub + efg.global_to_local
+        vertices = sub_fe.cells[interface_cells].astype(np.int64)
+        twin = dead_twin[vertices]
+        interface_vertices = np.where(twin >= 0, block_of_efg[np.maximum(twin, 0)], vertices)
+
+        # Boundary edges of the billet in the view's node numbering.
+        fe_edges = sub_fe.boundary_edges.astype(np.int64)
+        twin_e = dead_twin[fe_edges]
+        both_dead = np.all(twin_e >= 0, axis=1)
+        keys = _edge_keys(twin_e[:, 0], twin_e[:, 1], n_efg)
+        shared_with_bg = both_dead & np.isin(keys, bg_keys)
+        fe_view = np.where(twin_e >= 0, block_of_efg[np.maximum(twin_e, 0)], fe_edges)
+        keep = ~shared_with_bg
+        # Interface-cell edges with two EFG vertices (replicated) close background edges.
+        if_cells_twin = twin
+        if_edges = np.stack([if_cells_twin, np.roll(if_cells_twin, -1, axis=1)], axis=2).reshape(-1, 2)
+        if_edges = if_edges[np.all(if_edges >= 0, axis=1)]
+        if_keys = np.concatenate(comm.allgather(_edge_keys(if_edges[:, 0], if_edges[:, 1], n_efg)))
+        bg_boundary = once & ~np.isin(bg_keys, if_keys)
+        bg_view = block_of_efg[bg_edges[bg_boundary]]
+        edges = np.vstack([fe_view[keep], bg_view])
+        edge_owned = np.concatenate([sub_fe.boundary_edge_owned[keep], bg_edge_owner[bg_boundary] == comm.rank])
+        maps["old_cell_of_new"] = cell_map
+        maps["old_dof_of_new"] = old_dof
+        disc = cls(comm, fe=sub_fe, fe_tags=tags, efg=efg, dead_twin=dead_twin,
+                   interface_cells=interface_cells, interface_vertices=interface_vertices,
+                   boundary=(edges, edge_owned))
+        disc.parent = fe
+        return disc, layers, maps
+
+    # -- what exists ------------------------------------------------------------
+    @property
+    def has_fe(self) -> bool:
+        return self.fe is not None
+
+    @property
+    def has_custom(self) -> bool:
+        return self.efg is not None
+
+    def efg_blocks(self, global_ids):
+        """Combined local block of EFG nodes given by global id."""
+        return self.n_fe_local + self.efg.global_to_local[global_ids]
+
+    # -- node view --------------------------------------------------------------
+    def coordinates(self) -> np.ndarray:
+        """(n_local, 2) node coordinates (mm), FE then EFG (local order)."""
+        parts = []
+        if self.fe is not None:
+            x_fe = self.fe.coordinates()
+            if self.efg is not None and np.any(self.dead):
+                x_fe[self.dead] = self.efg.x[self.dead_twin[self.dead]]
+            parts.append(x_fe)
+        if self.efg is not None:
+            parts.append(self.efg.x[self.efg.local_to_global])
+        return np.vstack(parts) if parts else np.zeros((0, 2))
+
+    def set_coordinates(self, x: np.ndarray):
+        """Move all nodes (collective): EFG positions are taken from their owners."""
+        if self.efg is not None:
+            local = x[self.n_fe_local:]
+            self.efg.set_coordinates(self.efg.global_values(local[: self.efg.n_owned]))
+        if self.fe is not None:
+            x_fe = np.array(x[: self.n_fe_local])
+            if self.efg is not None and np.any(self.dead):
+                x_fe[self.dead] = self.efg.x[self.dead_twin[self.dead]]
+            self.fe.set_coordinates(x_fe)
+
+    def sum_to_owners(self, values: np.ndarray) -> np.ndarray:
+        """Totals of per-rank partial nodal sums, on owners and ghosts (collective)."""
+        values = np.asarray(values, dtype=float)
+        out = np.empty_like(values)
+        if self.fe is not None:
+            out[: self.n_fe_local] = self.fe.sum_to_owners(values[: self.n_fe_local])
+        if self.efg is not None:
+            # Local EFG orders differ between ranks: reduce in the global order.
+            l2g = self.efg.local_to_global
+            total = np.zeros((self.n_efg,) + values.shape[1:])
+            total[l2g] = values[self.n_fe_local:]
+            out[self.n_fe_local:] = self.comm.allreduce(total, op=MPI.SUM)[l2g]
+        return out
+
+    def owner_values(self, values: np.ndarray) -> np.ndarray:
+        """Every node gets its owner's value (collective)."""
+        values = np.asarray(values, dtype=float)
+        out = np.empty_like(values)
+        if self.fe is not None:
+            out[: self.n_fe_local] = self.fe.owner_values(values[: self.n_fe_local])
+        if self.efg is not None:
+            ex = values[self.n_fe_local:]
+            mask = self.owned[self.n_fe_local:]
+            masked = np.where(mask.reshape((-1,) + (1,) * (ex.ndim - 1)), ex, 0.0)
+            l2g = self.efg.local_to_global
+            total = np.zeros((self.n_efg,) + values.shape[1:])
+            total[l2g] = masked
+            out[self.n_fe_local:] = self.comm.allreduce(total, op=MPI.SUM)[l2g]
+        return out
+
+    def node_velocity(self, u_blocks: np.ndarray) -> np.ndarray:
+        """(n_local, 2) velocity at the nodes from block velocities (mm/s)."""
+        return np.einsum("na,nai->ni", self.node_weights, u_blocks[self.node_blocks])
+
+    def contact_velocity(self, u_blocks: np.ndarray) -> np.ndarray:
+        """(n_local, 2) velocities that the contact and symmetry constraints act on (mm/s).
+
+        FE nodes: the nodal velocity (the FE boundary is linear between nodes,
+        so nodal constraints hold along the whole edge). EFG nodes: the
+        boundary average ``int h_J v ds / int h_J ds`` with the boundary hat
+        function h_J of the node (two Gauss points per edge, r-weighted in
+        axisymmetry). With these rows a constant die pressure gives exactly
+        the consistent nodal forces ``p int phi_K ds``, so homogeneous flow
+        is the discrete solution (with nodal collocation of non-interpolating
+        MLS functions it is not, and the flow drifts into shear mechanisms).
+        """
+        return np.einsum("na,nai->ni", self.contact_weights, u_blocks[self.contact_blocks])
+
+    def expand(self, node_terms, matrix=False):
+        """Contact terms ``(idx (n, 1), values)`` -> block-level terms through the contact rows.
+
+        Residual values (n, 2) become (n, 2k) = w (x) f; tangent values
+        (n, 2, 2) become (n, 2k, 2k) = (w w^T) (x) K.
+        """
+        out = []
+        for idx, values in node_terms:
+            nodes = idx[:, 0]
+            blocks, w = self.contact_blocks[nodes], self.contact_weights[nodes]
+            if blocks.shape[1] == 1:
+                out.append((blocks, values.reshape(len(nodes), -1) if not matrix else values))
+                continue
+            if matrix:
+                v = np.einsum("na,nb,nij->naibj", w, w, values).reshape(len(nodes), 2 * w.shape[1], -1)
+            else:
+                v = (w[:, :, None] * values[:, None, :]).reshape(len(nodes), -1)
+            out.append((blocks, v))
+        return out
+
+    # -- integration cells ------------------------------------------------------
+    def update(self, x=None, constrained_edges=None):
+        """Recompute supports, node rows and shape data at the current positions (collective).
+
+        Args:
+            x: optional node coordinates to set first.
+            constrained_edges: (n_boundary_edges,) bool, edges whose two end
+                nodes carry the same die or symmetry constraint; the contact
+                rows of EFG nodes average over these (none: nodal rows).
+        """
+        self.constrained_edges = constrained_edges
+        if x is not None:
+            self.set_coordinates(x)
+        efg = self.efg
+        efg.update_radii()
+        blocks_of_col = self.n_fe_local + efg.global_to_local
+        nb, nw = self._node_rows(1.0)
+        k = nb.shape[1]
+        width = max(k, 1)
+        blocks = np.repeat(np.arange(self.n_local, dtype=np.int32)[:, None], width, axis=1)
+        weights = np.zeros((self.n_local, width))
+        weights[: self.n_fe_local, 0] = (~self.dead).astype(float)
+        blocks[self.n_fe_local:] = nb
+        weights[self.n_fe_local:] = nw
+        self.node_blocks, self.node_weights = blocks, weights
+        self.contact_blocks, self.contact_weights = self._with_contact_rows(blocks, weights, 1.0,
+                                                                            constrained_edges)
+        self.parts = [self._background_part(blocks_of_col)]
+        if len(self.interface_cells) or self.comm.allreduce(len(self.interface_cells), op=MPI.MAX):
+            self.parts.append(self._interface_part(blocks_of_col))
+
+    def _with_contact_rows(self, blocks, weights, radius_factor, constrained_edges):
+        """Node rows with the EFG boundary nodes' rows replaced by boundary averages."""
+        efg = self.efg
+        nfe = self.n_fe_local
+        if constrained_edges is None:
+            return blocks, weights
+        edges = self.boundary_edges[constrained_edges]
+        edges = edges[np.all(edges >= nfe, axis=1)]
+        if len(edges) == 0:
+            return blocks, weights
+        g = efg.local_to_global[edges - nfe]                       # global EFG ids (m, 2)
+        t = 0.5 + np.array([-0.5, 0.5]) / np.sqrt(3.0)
+        xa, xb = efg.x[g[:, 0]], efg.x[g[:, 1]]
+        points = (xa[:, None, :] * (1.0 - t)[None, :, None] + xb[:, None, :] * t[None, :, None])   # (m, 2, 2)
+        length = np.linalg.norm(xb - xa, axis=1)
+        w = 0.5 * length[:, None] * (points[..., 0] if self.axisymmetric else np.ones((len(g), 2)))
+        phi = efg.shape_rows(points.reshape(-1, 2), radius_factor)[0].tocoo()
+        point_edge, point_t = phi.row // 2, phi.row % 2
+        hat = np.stack([1.0 - t, t], axis=1)                        # (gauss, endpoint)
+        rows, cols, vals = [], [], []
+        for end in (0, 1):
+            rows.append(g[point_edge, end])
+            cols.append(phi.col)
+            vals.append(w[point_edge, point_t] * hat[point_t, end] * phi.data)
+        n = efg.n
+        average = scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                                          shape=(n, n))
+        average.sum_duplicates()
+        norm = np.asarray(average.sum(axis=1)).ravel()
+        has = norm > 0
+        average = scipy.sparse.diags(np.where(has, 1.0 / np.where(has, norm, 1.0), 0.0)) @ average
+        average = average.tocsr()[efg.local_to_global]
+        average.sort_indices()
+        counts = np.diff(average.indptr)
+        k = max(int(counts.max()), blocks.shape[1])
+        out_b = np.repeat(blocks[:, :1], k, axis=1)
+        out_w = np.zeros((self.n_local, k))
+        out_b[:, : blocks.shape[1]] = blocks
+        out_w[:, : blocks.shape[1]] = weights
+        local_has = np.flatnonzero(counts > 0)
+        out_w[nfe + local_has] = 0.0
+        row = np.repeat(np.arange(n), counts)
+        slot = np.arange(average.nnz) - average.indptr[row]
+        out_b[nfe + row, slot] = nfe + efg.global_to_local[average.indices]
+        out_w[nfe + row, slot] = average.data
+        return out_b, out_w
+
+    def _node_rows(self, radius_factor):
+        """Padded MLS rows at the EFG nodes in local order: (blocks (n, k), weights (n, k))."""
+        efg = self.efg
+        rows = efg.node_rows(radius_factor)[0][efg.local_to_global].tocsr()
+        rows.sort_indices()
+        counts = np.diff(rows.indptr)
+        k = int(counts.max())
+        row = np.repeat(np.arange(efg.n), counts)
+        slot = np.arange(rows.nnz) - rows.indptr[row]
+        cols = self.n_fe_local + efg.global_to_local[rows.indices]
+        blocks = np.repeat(cols[rows.indptr[:-1]][:, None], k, axis=1).astype(np.int32)
+        weights = np.zeros((efg.n, k))
+        blocks[row, slot] = cols
+        weights[row, slot] = rows.data
+        return blocks, weights
+
+    def _background_part(self, blocks_of_col, radius_factor=1.0):
+        efg = self.efg
+        nc, nq = len(efg.cells), efg.n_points
+        x, det, _ = efg.cell_geometry()
+        rows = efg.shape_rows(x.reshape(-1, 2), radius_factor)
+        if nc == 0:
+            return _empty_part(nq)
+        rows = tuple(scipy.sparse.csr_matrix((r.data, blocks_of_col[r.indices], r.indptr),
+                                             shape=(r.shape[0], self.n_local)) for r in rows)
+        n_per_cell = len(efg.cell_points)
+        blocks, phi, grad = kernels.pad_shape_rows(*rows, nc, n_per_cell)
+        vertex_nodes = (self.n_fe_local + efg.global_to_local[efg.cells]).astype(np.int32)
+        data = kernels.consistent_shape_data(blocks, phi, grad, x, det, efg.weights, efg.x[efg.cells],
+                                             self.axisymmetric)
+        return {"name": "efg", "data": data, "vertex_nodes": vertex_nodes, "points": x[:, :nq]}
+
+    def _interface_part(self, blocks_of_col, radius_factor=1.0):
+        efg = self.efg
+        nq = efg.n_points
+        cells = self.interface_cells
+        vertices = self.interface_vertices
+        coords = self.coordinates()[vertices] if len(cells) else np.zeros((0, 4, 2))
+        x, det, grad_n = kernels.map_to_cells(coords, efg.N, efg.dN)
+        rows = efg.shape_rows(x.reshape(-1, 2), radius_factor)
+        if len(cells) == 0:
+            return _empty_part(nq)
+        on_boundary = vertices >= self.n_fe_local
+        N = np.broadcast_to(efg.N, (len(cells),) + efg.N.shape)
+        rows = interface_shape_rows(N, grad_n, vertices, on_boundary, *rows, blocks_of_col, self.n_local)
+        blocks, phi, grad = kernels.pad_shape_rows(*rows, len(cells), len(efg.cell_points))
+        data = kernels.consistent_shape_data(blocks, phi, grad, x, det, efg.weights, coords, self.axisymmetric)
+        return {"name": "interface", "data": data, "vertex_nodes": vertices, "points": x[:, :nq]}
+
+    def pattern_couplings(self):
+        """Block lists to declare: supports enlarged by :data:`PATTERN_RADIUS_MARGIN`."""
+        if not self.has_custom:
+            return []
+        blocks_of_col = self.n_fe_local + self.efg.global_to_local
+        lists = [self._background_part(blocks_of_col, PATTERN_RADIUS_MARGIN)["data"].blocks]
+        if self.comm.allreduce(len(self.interface_cells), op=MPI.MAX):
+            lists.append(self._interface_part(blocks_of_col, PATTERN_RADIUS_MARGIN)["data"].blocks)
+        nb, nw = self._node_rows(PATTERN_RADIUS_MARGIN)
+        lists.append(nb[: self.efg.n_owned])
+        blocks = np.repeat(np.arange(self.n_local, dtype=np.int32)[:, None], nb.shape[1], axis=1)
+        weights = np.zeros(blocks.shape)
+        blocks[self.n_fe_local:], weights[self.n_fe_local:] = nb, nw
+        every_edge = np.ones(len(self.boundary_edges), dtype=bool)
+        cb, _ = self._with_contact_rows(blocks, weights, PATTERN_RADIUS_MARGIN, every_edge)
+        owned_ex = np.flatnonzero(self.owned[self.n_fe_local:]) + self.n_fe_local
+        lists.append(cb[owned_ex])
+        return lists + self.required_couplings(nodes_only=True)
+
+    def required_couplings(self, nodes_only=False):
+        """Block lists the current shape data and node rows use (for the pattern check)."""
+        lists = []
+        if not nodes_only:
+            lists = [p["data"].blocks for p in self.parts]
+        owned_ex = np.flatnonzero(self.owned[self.n_fe_local:]) + self.n_fe_local
+        lists.append(self.contact_blocks[owned_ex])
+        if np.any(self.dead):
+            lists.append(np.flatnonzero(self.dead).astype(np.int32)[:, None])
+        return lists
+
+    def custom_volume(self, axisymmetric: bool) -> float:
+        """Volume of this rank's custom cells at the current geometry."""
+        if not self.has_custom:
+            return 0.0
+        total = self.efg.volume(axisymmetric)
+        if len(self.interface_cells):
+            coords = self.coordinates()[self.interface_vertices]
+            nq = self.efg.n_points
+            x, det, _ = kernels.map_to_cells(coords, self.efg.N[:nq], self.efg.dN[:nq])
+            w = det * self.efg.weights
+            if axisymmetric:
+                w = w * 2.0 * np.pi * x[..., 0]
+            total += float(w.sum())
+        return total
+
+
+def _empty_part(nq):
+    z = np.zeros
+    data = kernels.ShapeData(z((0, 1), np.int32), z((0, nq, 1)), z((0, nq, 1, 2)), z((0, nq)), z((0, nq)),
+                             z((0, 1)), z((0, 1, 2)), z((0,)), z((0,)))
+    return {"data": data, "vertex_nodes": z((0, 4), np.int32), "weights": None}

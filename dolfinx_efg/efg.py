@@ -1,0 +1,167 @@
+"""The element-free Galerkin region: meshless nodes and background cells.
+
+EFG nodes carry the MLS approximation of eq. 6-16 (:mod:`dolfinx_efg.mls`);
+their nodal parameters are the *extra* dofs of
+:class:`dolfinx_efg.system.CoupledSystem`. The EFG region is integrated on
+*background cells*: the quadrilaterals the nodes came from (the billet's
+mesh for the full-EFG method, the converting and connective elements of a
+conversion), which move with the nodes as integration cells only; the
+approximation never uses them (paper, "Element-free Galerkin method").
+
+Parallel layout (a documented design choice): the node coordinates, support
+radii and nodal velocities of the EFG region are *replicated* on every rank
+(an EFG region holds hundreds to a few thousand nodes: one ``allgather`` per
+Newton iteration), while the background cells, their quadrature points and
+their history are *distributed* (each rank integrates the cells it owns).
+Each rank owns a contiguous slice of the EFG nodes (global numbering rank
+after rank); the others are ghosts of the extra index map, so every coupling
+a rank adds is local. Shape functions are evaluated on the current
+(deformed) node positions, the support radii recomputed by eq. 16 at the
+start of every step.
+
+Quadrature: the MLS integrands are rational, so Gauss rules on background
+cells are never exact; ``quadrature_degree`` (default 4: 3 x 3 points per
+cell) sets the rule of the plastic term, the volumetric penalty uses one point
+per cell like the FE part (no locking). ``benchmarks/efg_cost.py`` and
+``tests/test_efg.py`` show the effect of the order on the patch test.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+
+from . import kernels
+from .mls import SingularMomentMatrixError, shape_functions, support_radii
+
+__all__ = ["EFGRegion", "DEFAULT_ALPHA_SCALE", "DEFAULT_EFG_QUADRATURE_DEGREE"]
+
+#: Support size R_I = alpha_scale R_IJ (eq. 16); 2 is the usual EFG dilation.
+DEFAULT_ALPHA_SCALE = 2.0
+#: Support enlargement of EFG-boundary nodes: an interface cell touching the
+#: EFG region at one corner needs supports reaching its far corner (sqrt 2 h
+#: from that node, 2.1 h from the neighbouring boundary nodes).
+INTERFACE_RADIUS_FACTOR = 1.5
+#: 3 x 3 Gauss points per background cell for the plastic term.
+DEFAULT_EFG_QUADRATURE_DEGREE = 4
+
+
+class EFGRegion:
+    """Replicated EFG nodes and this rank's background cells.
+
+    Args:
+        comm: MPI communicator.
+        coordinates: (n, 2) coordinates of all EFG nodes, global order (mm),
+            identical on every rank.
+        owner_starts: (size + 1,) rank r owns global nodes
+            ``owner_starts[r]:owner_starts[r + 1]``.
+        cells: (n_cells, 4) this rank's background cells, global node ids,
+            counter-clockwise.
+        alpha_scale: eq. 16 scaling factor (> 0).
+        quadrature_degree: Gauss rule of the plastic term on background cells.
+        n_neighbours: neighbour list length of eq. 16.
+    """
+
+    def __init__(self, comm, coordinates, owner_starts, cells, alpha_scale=DEFAULT_ALPHA_SCALE,
+                 quadrature_degree=DEFAULT_EFG_QUADRATURE_DEGREE, n_neighbours=8):
+        if not (np.isfinite(alpha_scale) and alpha_scale > 0):
+            raise ValueError(f"alpha_scale must be a positive number, got {alpha_scale!r}")
+        self.comm = comm
+        self.x = np.array(coordinates, dtype=float).reshape(-1, 2)
+        self.n = len(self.x)
+        starts = np.asarray(owner_starts, dtype=np.int64)
+        if starts.shape != (comm.size + 1,) or starts[0] != 0 or starts[-1] != self.n:
+            raise ValueError("owner_starts must have size + 1 entries from 0 to the node count")
+        self.owner_starts = starts
+        self.start, self.end = int(starts[comm.rank]), int(starts[comm.rank + 1])
+        self.n_owned = self.end - self.start
+        everyone = np.arange(self.n, dtype=np.int64)
+        #: Local extra-node order: owned slice first, then all others (ghosts).
+        self.local_to_global = np.concatenate([everyone[self.start:self.end], everyone[:self.start],
+                                               everyone[self.end:]])
+        self.global_to_local = np.empty(self.n, dtype=np.int32)
+        self.global_to_local[self.local_to_global] = np.arange(self.n, dtype=np.int32)
+        self.ghosts = self.local_to_global[self.n_owned:]
+        self.ghost_owners = (np.searchsorted(starts, self.ghosts, side="right") - 1).astype(np.int32)
+        self.cells = np.asarray(cells, dtype=np.int64).reshape(-1, 4)
+        self.alpha_scale = float(alpha_scale)
+        self.n_neighbours = int(n_neighbours)
+        self.quadrature_degree = int(quadrature_degree)
+        self.points, self.weights = kernels.quadrature_rule(self.quadrature_degree)
+        # Plastic points, the cell centre (penalty point) and 2 Gauss points per
+        # edge (boundary integrals of the consistent integration, kernels doc).
+        self.cell_points = np.vstack([self.points, [[0.5, 0.5]], kernels.edge_rule()[0]])
+        self.N, self.dN = kernels.bilinear_shape(self.cell_points)
+        #: Nodes next to the interface layer (vertices of connective cells): their
+        #: supports are enlarged by INTERFACE_RADIUS_FACTOR so that every point of
+        #: an interface cell is covered by non-collinear nodes (eq. 4 needs phi there).
+        self.interface_nodes = np.zeros(self.n, dtype=bool)
+        self.owned_mask = np.zeros(self.n, dtype=bool)
+        self.owned_mask[self.start:self.end] = True
+        self.update_radii()
+
+    @property
+    def n_points(self) -> int:
+        """Plastic-term quadrature points per background cell."""
+        return len(self.weights)
+
+    def update_radii(self):
+        """Support radii of eq. 16 at the current node positions (mm)."""
+        self.radii = support_radii(self.x, self.alpha_scale, self.n_neighbours)
+        self.radii[self.interface_nodes] *= INTERFACE_RADIUS_FACTOR
+
+    def set_coordinates(self, x_global):
+        """Replace the node coordinates (identical on all ranks)."""
+        self.x[:] = x_global
+
+    def cell_geometry(self, cells=None):
+        """(points (nc, nq+1, 2), det J (nc, nq+1), grad N (nc, nq+1, 4, 2)) of background cells."""
+        cells = self.cells if cells is None else cells
+        return kernels.map_to_cells(self.x[cells], self.N, self.dN)
+
+    def shape_rows(self, points, radius_factor=1.0):
+        """MLS rows at ``points`` (M, 2) over global node ids; collective error check.
+
+        A singular moment matrix on any rank raises
+        :class:`dolfinx_efg.mls.SingularMomentMatrixError` on every rank.
+        """
+        failure = None
+        points = np.asarray(points, dtype=float).reshape(-1, 2)
+        try:
+            if len(points) == 0:
+                empty = scipy.sparse.csr_matrix((0, self.n))
+                rows = (empty, empty.copy(), empty.copy())
+            else:
+                rows = shape_functions(self.x, self.radii * radius_factor, points)
+        except SingularMomentMatrixError as error:
+            failure, rows = error, None
+        messages = self.comm.allgather(None if failure is None else str(failure))
+        bad = [m for m in messages if m is not None]
+        if bad:
+            if failure is not None:
+                raise failure
+            raise SingularMomentMatrixError(bad[0] + " (on another rank)", -1, None, 0, 0.0)
+        return rows
+
+    def node_rows(self, radius_factor=1.0):
+        """MLS rows at every EFG node position (n, n): the velocity v(x_I) = sum_J phi_J(x_I) u_J."""
+        return self.shape_rows(self.x, radius_factor)
+
+    def volume(self, axisymmetric: bool) -> float:
+        """Area (mm^2) or 2 pi r volume (mm^3) of this rank's background cells."""
+        if len(self.cells) == 0:
+            return 0.0
+        x, det, _ = self.cell_geometry()
+        nq = self.n_points
+        w = det[:, :nq] * self.weights
+        if axisymmetric:
+            w = w * 2.0 * np.pi * x[:, :nq, 0]
+        return float(w.sum())
+
+    def global_values(self, owned_values):
+        """Gather each rank's owned slice (n_owned, k) into the replicated (n, k) array."""
+        owned_values = np.ascontiguousarray(owned_values, dtype=float)
+        k = owned_values.shape[1] if owned_values.ndim == 2 else 1
+        out = np.empty((self.n, k))
+        counts = (np.diff(self.owner_starts) * k).astype(int)
+        self.comm.Allgatherv(owned_values.ravel(), [out.ravel(), counts])
+        return out if owned_values.ndim == 2 else out[:, 0]

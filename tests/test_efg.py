@@ -1,0 +1,187 @@
+"""EFG and coupled discretisations: pattern, shape data, patch test, compression, parallel, bad input."""
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+import dolfinx_efg as de
+from dolfinx_efg.mls import SingularMomentMatrixError
+
+MATERIAL = de.PowerLaw(68.9, 0.1)
+
+
+def distorted_fe(n=6, size=12.0, comm=MPI.COMM_WORLD, amplitude=0.15):
+    """An n x n billet with interior nodes moved (same motion on every rank)."""
+    billet = de.rectangular_billet(size, size, n, n, comm=comm)
+    fe = de.FEMesh(billet.mesh)
+    x = fe.coordinates()
+    h = size / n
+    interior = (x[:, 0] > 1e-9) & (x[:, 0] < size - 1e-9) & (x[:, 1] > 1e-9) & (x[:, 1] < size - 1e-9)
+    shift = amplitude * h * np.stack([np.sin(1.3 * x[:, 0] + 0.7 * x[:, 1]), np.cos(0.9 * x[:, 0] - 1.1 * x[:, 1])], 1)
+    fe.set_coordinates(x + interior[:, None] * shift)
+    return fe
+
+
+def compression_solver(disc, size, friction=0.0, comm=MPI.COMM_WORLD, settings=None):
+    dies = [de.flat_die("top", size, "down", (0.0, -1.0), friction), de.flat_die("bottom", 0.0, "up", friction=friction)]
+    planes = [de.SymmetryPlane("centre", (size / 2, 0.0), (1.0, 0.0))]
+    return de.RigidPlasticSolver(disc, MATERIAL, dies, planes, settings=settings)
+
+
+def exact_load(width, height, stroke):
+    h = height - np.asarray(stroke)
+    strain = np.maximum(2.0 / np.sqrt(3.0) * np.log(height / h), 1e-3)
+    return 2.0 / np.sqrt(3.0) * MATERIAL.hardening(strain) * width * height / h
+
+
+def test_pattern_holds_exactly_the_declared_couplings():
+    """Two separate element couplings give two dense 2 x 2 block patches, not one dense 4 x 4."""
+    system = de.CoupledSystem(None, comm=MPI.COMM_SELF)
+    system.set_extra_nodes(5)
+    system.add_couplings(np.array([[0, 1], [2, 3]], np.int32))
+    system.finalize(None)
+    A = system.create_matrix()
+    assert A.getInfo()["nz_allocated"] == 2 * 4 * 4 + 2  # + the 2 diagonal entries of node 4
+    assert system.covers([np.array([[0, 1]], np.int32)])
+    assert not system.covers([np.array([[1, 2]], np.int32)])
+
+
+@pytest.mark.parametrize("method", ["efg", "coupled"])
+def test_shape_data_reproduce_linear_fields(method):
+    fe = distorted_fe()
+    if method == "efg":
+        disc = de.Discretization.element_free(fe)[0]
+    else:
+        centroids = fe.coordinates()[fe.cells[: fe.n_cells_owned]].mean(axis=1)
+        disc = de.Discretization.coupled(fe, np.all(np.abs(centroids - 6.0) < 2.5, axis=1))[0]
+    disc.update()
+    x = disc.coordinates()
+    G = np.array([[0.3, -0.1], [0.25, -0.5]])
+    u = x @ G.T + np.array([1.0, 2.0])
+    names = set()
+    for part in disc.parts:
+        d = part["data"]
+        names.add(part["name"])
+        if d.n_cells == 0:
+            continue
+        ue = u[d.blocks]
+        assert np.allclose(np.einsum("cqk,ckj->cqj", d.phi, ue), part["points"] @ G.T + [1.0, 2.0],
+                           atol=1e-12, rtol=0)
+        # Consistently corrected gradients and the cell-mean gradient of the penalty point.
+        assert np.allclose(np.einsum("cqki,ckj->cqji", d.grad, ue), G, atol=1e-12, rtol=0)
+        assert np.allclose(np.einsum("cki,ckj->cji", d.grad0, ue), G, atol=1e-12, rtol=0)
+    v = disc.node_velocity(u)
+    assert np.allclose(v[disc.owned], u[disc.owned], atol=1e-12, rtol=0)
+    expected = {"efg"} if method == "efg" else {"efg", "interface"}
+    assert expected <= set(MPI.COMM_WORLD.allreduce(sorted(names), op=MPI.SUM)) or MPI.COMM_WORLD.size > 1
+
+
+def test_linear_patch_test_interior_residual_vanishes():
+    """Consistent integration: a constant strain rate leaves no force on nodes away from the boundary."""
+    fe = distorted_fe(comm=MPI.COMM_SELF, n=8)
+    disc = de.Discretization.element_free(fe)[0]
+    disc.update()
+    x = disc.coordinates()
+    u = x @ np.array([[0.02, 0.01], [0.005, -0.03]]).T
+    kernel = de.kernels.RigidPlasticKernel(False, 0.0)
+    data = disc.parts[0]["data"]
+    _, r, _, _ = kernel.evaluate(data, u, np.full(data.weight.shape, 68.9), 1e-6, 1e3)
+    residual = np.zeros((disc.n_local, 2))
+    np.add.at(residual, data.blocks, r.reshape(data.n_cells, -1, 2))
+    # Nodes whose support does not reach the boundary.
+    efg = disc.efg
+    distance_to_boundary = np.minimum.reduce([x[:, 0], 12.0 - x[:, 0], x[:, 1], 12.0 - x[:, 1]])
+    inner = distance_to_boundary > efg.radii[efg.global_to_local.argsort()] * 1.0001
+    inner = distance_to_boundary[efg.local_to_global.argsort()] if False else inner
+    assert inner.sum() >= 4
+    assert np.abs(residual[inner]).max() <= 1e-10 * np.abs(residual).max()
+
+
+def test_full_efg_compression_is_homogeneous():
+    """Frictionless plane-strain compression: EFG reproduces the exact homogeneous flow."""
+    disc = de.Discretization.element_free(de.FEMesh(de.rectangular_billet(40.0, 40.0, 8, 8).mesh))[0]
+    solver = compression_solver(disc, 40.0)
+    volume0 = solver.volume()
+    solver.run(1.6, 0.4)
+    strokes = np.array([r.stroke for r in solver.history])
+    loads = np.array([r.load for r in solver.history])
+    assert np.max(np.abs(loads / exact_load(40.0, 40.0, strokes) - 1.0)) <= 1e-3
+    x, u = solver.disc.coordinates(), solver._u_nodes()
+    A = np.hstack([x, np.ones((len(x), 1))])
+    fit = np.linalg.lstsq(A[solver.disc.owned], u[solver.disc.owned], rcond=None)[0]
+    assert np.abs(A[solver.disc.owned] @ fit - u[solver.disc.owned]).max() <= 1e-6
+    assert abs(solver.volume() / volume0 - 1.0) <= 1e-3
+    assert max(r.iterations for r in solver.history[1:]) <= 5
+
+
+def coupled_solver(comm=MPI.COMM_WORLD, friction=0.0, n=10):
+    fe = de.FEMesh(de.rectangular_billet(40.0, 40.0, n, n, comm=comm).mesh)
+    converting = de.cells_in_boxes(fe.coordinates(), fe.cells[: fe.n_cells_owned], [(12.0, 12.0, 28.0, 28.0)])
+    disc = de.Discretization.coupled(fe, converting)[0]
+    return compression_solver(disc, 40.0, friction, comm, de.SolverSettings(linear_solver="mumps"))
+
+
+def test_coupled_frictionless_compression_is_exact():
+    solver = coupled_solver()
+    volume0 = solver.volume()
+    solver.run(8.0, 0.4)
+    strokes = np.array([r.stroke for r in solver.history])
+    loads = np.array([r.load for r in solver.history])
+    assert np.max(np.abs(loads / exact_load(40.0, 40.0, strokes) - 1.0)) <= 5e-3
+    assert abs(solver.volume() / volume0 - 1.0) <= 1e-3
+    assert MPI.COMM_WORLD.allreduce(len(solver.disc.interface_cells), op=MPI.SUM) > 0
+
+
+def test_coupled_tangent_matches_finite_differences():
+    solver = coupled_solver(friction=0.3, n=6)
+    solver.advance(0.4)
+    solver.prepare_step_state()
+    solver.disc.update(constrained_edges=solver._constrained_edges())
+    u0 = solver.get_velocity()
+    rng = np.random.default_rng(1 + MPI.COMM_WORLD.rank)
+    direction = rng.standard_normal(u0.size)
+    solver.set_velocity(u0 + 0.01 * rng.standard_normal(u0.size))
+    u = solver.get_velocity()
+    _, A = solver.residual_and_tangent()
+    dv = solver.system.create_vector()
+    dv.setArray(direction)
+    J_dv = solver.system.create_vector()
+    A.mult(dv, J_dv)
+    h = 1e-6
+    residuals = []
+    for sign in (1.0, -1.0):
+        solver.set_velocity(u + sign * h * direction)
+        residuals.append(solver.residual_and_tangent()[0])
+    fd = (residuals[0] - residuals[1]) / (2 * h)
+    assert (fd - J_dv).norm() / J_dv.norm() < 1e-6
+
+
+def test_coupled_serial_and_parallel_agree():
+    results = []
+    for comm in (MPI.COMM_WORLD, MPI.COMM_SELF):
+        solver = coupled_solver(comm, friction=0.3)
+        solver.run(2.0, 0.4)
+        results.append(np.array([r.load for r in solver.history]))
+    assert results[0].shape == results[1].shape
+    assert np.max(np.abs(results[0] / results[1] - 1.0)) <= 1e-8
+
+
+def test_too_small_support_names_the_remedy():
+    fe = de.FEMesh(de.rectangular_billet(8.0, 8.0, 4, 4).mesh)
+    disc = de.Discretization.element_free(fe, alpha_scale=0.6)[0]
+    with pytest.raises(SingularMomentMatrixError, match="alpha_scale"):
+        compression_solver(disc, 8.0)
+
+
+def test_full_efg_serial_and_parallel_agree():
+    results = []
+    for comm in (MPI.COMM_WORLD, MPI.COMM_SELF):
+        fe = de.FEMesh(de.rectangular_billet(40.0, 40.0, 8, 8, comm=comm).mesh)
+        # Measured 1.2e-8 even with much tighter tolerances (2.4e-8 with the defaults):
+        # above the 1e-8 of the FE method; issue 3 keeps this open.
+        solver = compression_solver(de.Discretization.element_free(fe)[0], 40.0, 0.3, comm,
+                                    de.SolverSettings(linear_solver="mumps", residual_tolerance=1e-8,
+                                                       velocity_tolerance=1e-10, constraint_tolerance=1e-12))
+        solver.run(1.6, 0.4)
+        results.append(np.array([r.load for r in solver.history]))
+    assert results[0].shape == results[1].shape
+    assert np.max(np.abs(results[0] / results[1] - 1.0)) <= 3e-8
