@@ -118,6 +118,22 @@ class StepRecord:
     cutbacks: int = 0      # step halvings this step needed
 
 
+def _bilinear_transfer(from_points, to_points):
+    """(n_to, 4) matrix: bilinear interpolation through values at 4 tensor Gauss points."""
+    a = np.unique(np.round(from_points[:, 0], 12))
+    if a.size != 2:
+        raise ValueError("strain transfer expects 2 x 2 tensor Gauss points")
+    lo, hi = a
+
+    def lagrange(t):
+        return np.stack([(hi - t) / (hi - lo), (t - lo) / (hi - lo)], axis=1)
+
+    lx_to, ly_to = lagrange(to_points[:, 0]), lagrange(to_points[:, 1])
+    ix = np.isclose(from_points[:, 0], hi).astype(int)
+    iy = np.isclose(from_points[:, 1], hi).astype(int)
+    return lx_to[:, ix] * ly_to[:, iy]
+
+
 class RigidPlasticSolver:
     """Rigid-plastic solver on FE, EFG or coupled discretisations (paper eq. 17-28).
 
@@ -270,6 +286,92 @@ class RigidPlasticSolver:
         if gap > self.contact.tolerance:
             raise ValueError(f"die {die.name!r} never touches the billet: after a stroke of {stroke:.4g} mm "
                              f"it is still {gap:.4g} mm away")
+
+    # -- conversion ----------------------------------------------------------------
+    def convert(self, converting, alpha_scale=None, quadrature_degree=None):
+        """Convert FE cells to EFG on the current geometry (paper Fig. 3); the run goes on.
+
+        The cells flagged in ``converting`` plus one connective layer become EFG
+        background cells, their vertices EFG nodes, the next layer interface
+        cells (:meth:`Discretization.coupled`). State transfer, documented rule:
+
+        * effective strain: the bilinear function through a cell's 2 x 2 Gauss
+          values is evaluated at the new quadrature points of the same cell
+          (background and interface cells keep their geometry). Gauss rules of
+          2 x 2 and more integrate it exactly, so the volume integral of the
+          strain, hence the mean strain of the converted region, is preserved
+          to round-off (plastic work, a nonlinear function of the strain, to
+          the interpolation error: see the tests);
+        * velocity: EFG parameters start from the old nodal velocities (the
+          initial guess of the next step); contact active sets, normals and
+          multipliers move with their nodes.
+
+        Only the first event of a run is supported so far (a discretisation
+        that already has EFG nodes raises ``ValueError``).
+
+        Args:
+            converting: (n_cells_owned,) bool over the current FE cells.
+            alpha_scale, quadrature_degree: EFG settings (defaults of :class:`EFGRegion`).
+        Returns:
+            dict: cells converted, EFG nodes, interface cells (global counts).
+        """
+        from .efg import DEFAULT_ALPHA_SCALE, DEFAULT_EFG_QUADRATURE_DEGREE
+        from .kernels import quadrature_rule
+        old = self.disc
+        if old.has_custom or not old.has_fe:
+            raise ValueError("convert() supports the first conversion of a pure FE model only")
+        fe = old.fe
+        converting = np.asarray(converting, dtype=bool)
+        if converting.shape != (fe.n_cells_owned,):
+            raise ValueError(f"converting must be a bool array over the {fe.n_cells_owned} owned FE cells")
+        new, layers, maps = Discretization.coupled(fe, converting, alpha_scale or DEFAULT_ALPHA_SCALE,
+                                                   quadrature_degree or DEFAULT_EFG_QUADRATURE_DEGREE)
+        comm = self.comm
+        n_global = len(layers.efg_nodes)
+        old_gid = maps["global_of_local"]
+
+        def global_array(values):
+            """Owned old nodal values gathered in global FE node order."""
+            return np.concatenate(comm.allgather(np.asarray(values)[: fe.n_owned]))
+
+        efg_old_gid = np.flatnonzero(layers.efg_nodes)
+        view_old_gid = np.concatenate([old_gid[maps["old_dof_of_new"]] if new.has_fe else np.zeros(0, np.int64),
+                                       efg_old_gid[new.efg.local_to_global]])
+        u_global = global_array(self.u.x.array.reshape(-1, 2))
+        u_fe = u_global[view_old_gid[: new.n_fe_local]] if new.has_fe else None
+        u_extra = u_global[efg_old_gid]
+        # Strain: bilinear through the 2 x 2 Gauss values, at the new points.
+        gauss = self.forms.quadrature_points()
+        points, _ = quadrature_rule(new.efg.quadrature_degree)
+        transfer = _bilinear_transfer(gauss, points)
+        strain_fe = None
+        if new.has_fe:
+            strain_fe = self.effective_strain[maps["old_cell_of_new"]]
+        background = self.effective_strain[maps["background_old_cells"]] @ transfer.T
+        strain_custom = [background]
+        if comm.allreduce(len(new.interface_cells), op=MPI.MAX):
+            strain_custom.append(strain_fe[new.interface_cells] @ transfer.T)
+        contact_old = self.contact
+        dies, planes = contact_old.dies, contact_old.planes
+        state = [global_array(a.astype(float)) for a in contact_old.die_active]
+        multipliers = [global_array(m) for m in contact_old.die_multiplier]
+        self._setup_discretization(new, strain_fe, strain_custom, u_fe, u_extra)
+        self.contact = self._new_contact(dies, planes)
+        self.contact.set_friction_state(np.zeros(new.n_local), self.friction_velocity)
+        for k in range(len(dies)):
+            self.contact.die_active[k][:] = state[k][view_old_gid] > 0.5
+            self.contact.die_multiplier[k][:] = multipliers[k][view_old_gid]
+            self.contact.die_active[k][: new.n_fe_local][new.dead] = False
+        self.contact.update_normals(new.coordinates())
+        event = {"stroke_mm": self.stroke(),
+                 "cells_converted": comm.allreduce(int(np.count_nonzero(converting)), op=MPI.SUM),
+                 "background_cells": comm.allreduce(len(new.efg.cells), op=MPI.SUM),
+                 "efg_nodes": new.n_efg,
+                 "interface_cells": comm.allreduce(len(new.interface_cells), op=MPI.SUM)}
+        del n_global
+        self.conversions.append(event)
+        self.conversion_maps = maps
+        return event
 
     # -- state -------------------------------------------------------------------
     def _u_blocks(self):

@@ -185,3 +185,44 @@ def test_full_efg_serial_and_parallel_agree():
         results.append(np.array([r.load for r in solver.history]))
     assert results[0].shape == results[1].shape
     assert np.max(np.abs(results[0] / results[1] - 1.0)) <= 3e-8
+
+
+def test_conversion_mid_run_preserves_strain_and_load():
+    """FE run, convert a central region, go on: strain integral kept, load follows the FE run."""
+    def solver_fe():
+        fe = de.FEMesh(de.rectangular_billet(40.0, 40.0, 10, 10).mesh)
+        return fe, compression_solver(fe, 40.0, 0.3)
+
+    fe, solver = solver_fe()
+    solver.run(4.0, 0.4)
+    cells = fe.cells[: fe.n_cells_owned]
+    centroids = fe.coordinates()[cells].mean(axis=1)
+    converting = np.all(np.abs(centroids - [20.0, 18.0]) < 7.0, axis=1)
+    gauss_w = 0.25 * np.ones(4)
+    x, det, _ = de.kernels.map_to_cells(fe.coordinates()[cells], *de.kernels.bilinear_shape(
+        solver.forms.quadrature_points()))
+    strain_fe = solver.effective_strain[: fe.n_cells_owned]
+    work = MATERIAL.hardening(np.maximum(strain_fe, 1e-3)) * np.maximum(strain_fe, 1e-3) / 1.1  # K e^(n+1)/(n+1)
+    event = solver.convert(converting)
+    layers_cells = event["background_cells"]
+    assert event["cells_converted"] == MPI.COMM_WORLD.allreduce(int(converting.sum()), op=MPI.SUM) > 0
+    assert event["interface_cells"] > 0 and event["efg_nodes"] > 0 and layers_cells >= event["cells_converted"]
+    # Strain integral over the background cells: before (FE 2 x 2) and after (EFG rule).
+    part = solver.disc.parts[0]["data"]
+    after = MPI.COMM_WORLD.allreduce(float(np.sum(solver.custom_strain[0] * part.weight)), op=MPI.SUM)
+    old_cells = solver.conversion_maps["background_old_cells"]
+    before = MPI.COMM_WORLD.allreduce(float(np.sum(strain_fe[old_cells] * det[old_cells] * gauss_w)), op=MPI.SUM)
+    assert abs(after / before - 1.0) < 1e-12
+    work_after = MATERIAL.hardening(np.maximum(solver.custom_strain[0], 1e-3)) * \
+        np.maximum(solver.custom_strain[0], 1e-3) / 1.1
+    w_after = MPI.COMM_WORLD.allreduce(float(np.sum(work_after * part.weight)), op=MPI.SUM)
+    w_before = MPI.COMM_WORLD.allreduce(float(np.sum(work[old_cells] * det[old_cells] * gauss_w)), op=MPI.SUM)
+    print("conversion: strain integral", after / before - 1.0, "plastic work", w_after / w_before - 1.0)
+    assert abs(w_after / w_before - 1.0) < 1e-6
+    solver.run(2.0, 0.4)
+    _, reference = solver_fe()
+    reference.run(6.0, 0.4)
+    loads = np.array([r.load for r in solver.history])
+    expected = np.array([r.load for r in reference.history])
+    print("conversion: max load difference to FE", np.max(np.abs(loads / expected - 1.0)))
+    assert np.max(np.abs(loads / expected - 1.0)) < 0.01
