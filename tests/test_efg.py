@@ -226,3 +226,37 @@ def test_conversion_mid_run_preserves_strain_and_load():
     expected = np.array([r.load for r in reference.history])
     print("conversion: max load difference to FE", np.max(np.abs(loads / expected - 1.0)))
     assert np.max(np.abs(loads / expected - 1.0)) < 0.01
+
+
+def test_patch_test_demo_reproduces_linear_field(tmp_path_factory):
+    import demo_patch_test
+    out = str(tmp_path_factory.mktemp("patch")) if MPI.COMM_WORLD.rank == 0 else None
+    summary = demo_patch_test.main(["--out", MPI.COMM_WORLD.bcast(out)])
+    for zone in ("fe", "interface", "efg"):
+        assert summary["velocity_error"][zone] <= 1e-10
+        assert summary["gradient_error"][zone] <= 1e-9
+    assert summary["interior_residual_relative"] <= 1e-12
+    assert summary["efg_nodes"] > 0 and summary["interface_cells"] > 0 and summary["fe_cells"] > 0
+
+
+def test_coupled_fe_block_equals_dolfinx_matrix():
+    """The FE block of the combined matrix (DOLFINx forms only) is DOLFINx's own matrix."""
+    import dolfinx.fem.petsc
+    fe = de.FEMesh(de.rectangular_billet(12.0, 12.0, 8, 8, comm=MPI.COMM_SELF).mesh)
+    centroids = fe.coordinates()[fe.cells].mean(axis=1)
+    disc = de.Discretization.coupled(fe, np.all(np.abs(centroids - 6.0) < 2.0, axis=1))[0]
+    solver = compression_solver(disc, 12.0, 0.3, MPI.COMM_SELF)
+    solver.prepare_step_state()
+    x = solver.disc.fe.coordinates()
+    solver.u.x.array[:] = np.stack([0.01 * x[:, 0] ** 2, -x[:, 1] / 12.0], axis=1).ravel()
+    solver.system.assemble_matrix(solver.A, solver.fe_forms[2], [])
+    combined = solver.A.convert("dense").getDenseArray()
+    n = 2 * solver.disc.n_fe_local
+    reference = 0
+    for form in solver.fe_forms[2]:
+        M = dolfinx.fem.petsc.assemble_matrix(form)
+        M.assemble()
+        reference = reference + M.convert("dense").getDenseArray()
+    assert np.abs(combined[:n, :n] - reference).max() <= 1e-12 * np.abs(reference).max()
+    assert np.abs(combined[n:, :]).max() == 0.0
+    assert MPI.COMM_SELF.allreduce(len(solver.disc.interface_cells)) > 0
