@@ -260,3 +260,30 @@ def test_coupled_fe_block_equals_dolfinx_matrix():
     assert np.abs(combined[:n, :n] - reference).max() <= 1e-12 * np.abs(reference).max()
     assert np.abs(combined[n:, :]).max() == 0.0
     assert MPI.COMM_SELF.allreduce(len(solver.disc.interface_cells)) > 0
+
+
+def test_adaptive_monitor_converts_barrelled_sides():
+    """Tight angle limits: the barrelling sides distort first, two boxes (3 x 3 test), one event."""
+    from dolfinx_efg.adaptive import AdaptiveConversion
+    from dolfinx_efg.quality import ConversionCriteria
+    fe = de.FEMesh(de.rectangular_billet(40.0, 40.0, 10, 10).mesh)
+    solver = compression_solver(fe, 40.0, 0.3)
+    monitor = AdaptiveConversion(solver, ConversionCriteria(min_angle=88.0, max_angle=92.0))
+    events = []
+    for _ in range(5):
+        solver.advance(0.4)
+        event = monitor.check()
+        if event:
+            events.append(event)
+    assert len(events) == 1
+    event = events[0]
+    assert event["stroke_mm"] == pytest.approx(1.6)
+    assert len(event["boxes"]) == 2
+    left, right = sorted(event["boxes"])
+    assert left[2] < 20.0 < right[0]          # one box on each barrelled side
+    assert event["cells_converted"] > 0 and event["interface_cells"] > 0
+    assert solver.conversions == events
+    with pytest.raises(NotImplementedError, match="second conversion event"):
+        for _ in range(5):
+            solver.advance(0.4)
+            monitor.check()

@@ -1,0 +1,109 @@
+"""Adaptive FE-to-EFG conversion: watch the FE mesh, convert distorted regions.
+
+Paper section "ADAPTIVE FE-EFG COUPLING METHOD": after every step each FE
+cell is checked against the conversion criteria (:mod:`dolfinx_efg.quality`:
+interior angles, aspect ratio, die interference of boundary edges relative to
+their original length). When any cell fails, one or two bounding boxes barely
+enclosing the nodes of the distorted cells are built (3 x 3 subsidiary-cell
+test, :func:`dolfinx_efg.regions.bounding_boxes`), every cell whose centroid is
+in a box converts, and :meth:`RigidPlasticSolver.convert` performs the event
+(layers, EFG nodes, DOLFINx mesh rebuilt, history transferred, PETSc system
+rebuilt). The monitor costs one vectorised pass over the FE cells per step.
+
+The distortion test is global (gathered to every rank: a few hundred cells), so
+every rank decides the same boxes.
+"""
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+
+from .quality import ConversionCriteria, distorted_cells, edge_interference, interference_per_cell
+from .regions import bounding_boxes, cells_in_boxes
+
+__all__ = ["AdaptiveConversion"]
+
+
+class AdaptiveConversion:
+    """Conversion monitor for a :class:`dolfinx_efg.solver.RigidPlasticSolver`.
+
+    Args:
+        solver: the solver (pure FE at the start).
+        criteria: :class:`ConversionCriteria` (paper defaults: 30/150 deg, 3.5, 5 %).
+        alpha_scale, quadrature_degree: EFG settings of the converted region.
+    """
+
+    def __init__(self, solver, criteria=None, alpha_scale=None, quadrature_degree=None):
+        self.solver = solver
+        self.criteria = criteria or ConversionCriteria()
+        self.alpha_scale = alpha_scale
+        self.quadrature_degree = quadrature_degree
+        fe = solver.disc.fe
+        x = fe.coordinates()
+        edges = fe.boundary_edges
+        self._edge_key = self._keys(fe, edges)
+        self._original_length = dict(zip(self._edge_key, np.linalg.norm(x[edges[:, 1]] - x[edges[:, 0]], axis=1)))
+        self.events = []
+        self.pending = None
+
+    @staticmethod
+    def _keys(fe, edges):
+        gid = fe.V.dofmap.index_map.local_to_global(np.arange(fe.n_local, dtype=np.int32)).astype(np.int64)
+        a, b = gid[edges[:, 0]], gid[edges[:, 1]]
+        return list(zip(np.minimum(a, b).tolist(), np.maximum(a, b).tolist()))
+
+    def _interference(self, fe, x, cells):
+        """Per-cell die interference of boundary edges whose two nodes touch a die."""
+        contact = self.solver.contact
+        edges = fe.boundary_edges
+        keys = self._keys(fe, edges)
+        lengths = np.array([self._original_length.get(k, np.nan) for k in keys])
+        worst = np.zeros(len(edges))
+        for k, die in enumerate(contact.dies):
+            active = contact.die_active[k][: fe.n_local]
+            both = active[edges[:, 0]] & active[edges[:, 1]] & np.isfinite(lengths)
+            if np.any(both):
+                worst[both] = np.maximum(worst[both], edge_interference(
+                    x, edges[both], lengths[both], lambda p, die=die: die.signed_distance(p)))
+        return interference_per_cell(cells, edges, worst)
+
+    def distorted(self):
+        """(n_owned FE cells,) bool of cells failing a criterion, and a global flag."""
+        disc = self.solver.disc
+        fe = disc.fe
+        cells = fe.cells[disc.fe_cells]
+        x = fe.coordinates()
+        mask_fe = distorted_cells(x, cells, self.criteria, self._interference(fe, x, cells))
+        mask = np.zeros(fe.n_cells_owned, dtype=bool)
+        mask[disc.fe_cells] = mask_fe
+        return mask, self.solver.comm.allreduce(int(mask.sum()), op=MPI.SUM)
+
+    def check(self):
+        """After a step: convert if any cell is distorted. Returns the event dict or None.
+
+        Raises:
+            NotImplementedError: distortion after the run's first event (merging
+                a new region into an existing EFG region is not implemented yet).
+        """
+        solver = self.solver
+        mask, count = self.distorted()
+        if count == 0:
+            return None
+        if solver.disc.has_custom:
+            raise NotImplementedError(
+                f"{count} FE cells distorted at stroke {solver.stroke():.3f} mm after a conversion: a second "
+                "conversion event (growing the EFG region) is not implemented yet")
+        comm = solver.comm
+        fe = solver.disc.fe
+        x = fe.coordinates()
+        owned_cells = fe.cells[: fe.n_cells_owned]
+        # Global decision: gather the distorted cells' vertex coordinates.
+        corners = np.vstack(comm.allgather(x[owned_cells[mask]].reshape(-1, 2)))
+        n = len(corners) // 4
+        boxes = bounding_boxes(corners, np.ones(n, bool), np.arange(4 * n).reshape(n, 4))
+        converting = cells_in_boxes(x, owned_cells, boxes)
+        event = solver.convert(converting, self.alpha_scale, self.quadrature_degree)
+        event["distorted_cells"] = count
+        event["boxes"] = [list(map(float, b)) for b in boxes]
+        self.events.append(event)
+        return event
