@@ -68,35 +68,28 @@ class AdaptiveConversion:
         return interference_per_cell(cells, edges, worst)
 
     def distorted(self):
-        """(n_owned FE cells,) bool of cells failing a criterion, and a global flag."""
-        disc = self.solver.disc
-        fe = disc.fe
-        cells = fe.cells[disc.fe_cells]
+        """(n_owned DOLFINx cells,) bool of cells failing a criterion, and the global count."""
+        fe = self.solver.disc.fe
+        cells = fe.cells[: fe.n_cells_owned]       # FE and interface cells: the mesh that distorts
         x = fe.coordinates()
-        mask_fe = distorted_cells(x, cells, self.criteria, self._interference(fe, x, cells))
-        mask = np.zeros(fe.n_cells_owned, dtype=bool)
-        mask[disc.fe_cells] = mask_fe
+        mask = distorted_cells(x, cells, self.criteria, self._interference(fe, x, cells))
         return mask, self.solver.comm.allreduce(int(mask.sum()), op=MPI.SUM)
 
     def check(self):
         """After a step: convert if any cell is distorted. Returns the event dict or None.
 
-        Raises:
-            NotImplementedError: distortion after the run's first event (merging
-                a new region into an existing EFG region is not implemented yet).
+        Later events grow the EFG region: the new boxes merge with the earlier
+        region through :meth:`Discretization.grow` (cells already EFG stay EFG).
         """
         solver = self.solver
         mask, count = self.distorted()
         if count == 0:
             return None
-        if solver.disc.has_custom:
-            raise NotImplementedError(
-                f"{count} FE cells distorted at stroke {solver.stroke():.3f} mm after a conversion: a second "
-                "conversion event (growing the EFG region) is not implemented yet")
         comm = solver.comm
         fe = solver.disc.fe
         x = fe.coordinates()
         owned_cells = fe.cells[: fe.n_cells_owned]
+        mask = mask.copy()
         # Global decision: gather the distorted cells' vertex coordinates.
         corners = np.vstack(comm.allgather(x[owned_cells[mask]].reshape(-1, 2)))
         n = len(corners) // 4

@@ -48,25 +48,6 @@ FE_TAG, INTERFACE_TAG = 1, 2
 PATTERN_RADIUS_MARGIN = 1.3
 
 
-def _gather_mesh(fe: FEMesh):
-    """Replicate the owned nodes and cells of ``fe`` on every rank (global node ids).
-
-    Returns (coordinates (n, 2), cells (n_cells, 4), cell owner rank, node owner
-    starts (size + 1), global id of each local dof block).
-    """
-    comm = fe.comm
-    imap = fe.V.dofmap.index_map
-    global_of_local = imap.local_to_global(np.arange(fe.n_local, dtype=np.int32)).astype(np.int64)
-    x = fe.coordinates()
-    coords = np.vstack(comm.allgather(x[: fe.n_owned]))
-    owned_cells = fe.cells[: fe.n_cells_owned]
-    cell_lists = comm.allgather(global_of_local[owned_cells])
-    cells = np.vstack(cell_lists) if cell_lists else np.zeros((0, 4), np.int64)
-    owner = np.concatenate([np.full(len(c), r, np.int32) for r, c in enumerate(cell_lists)])
-    starts = np.concatenate([[0], np.cumsum(comm.allgather(fe.n_owned))])
-    return coords, cells, owner, starts, global_of_local
-
-
 def _edge_keys(a, b, n):
     lo, hi = np.minimum(a, b), np.maximum(a, b)
     return lo.astype(np.int64) * n + hi
@@ -143,75 +124,127 @@ class Discretization:
     @classmethod
     def coupled(cls, fe: FEMesh, converting, alpha_scale=DEFAULT_ALPHA_SCALE,
                 quadrature_degree=DEFAULT_EFG_QUADRATURE_DEGREE):
-        """Convert the owned cells flagged in ``converting`` (paper Fig. 3).
+        """Convert the owned cells of a plain FE mesh flagged in ``converting`` (paper Fig. 3).
 
-        Converting cells plus one connective layer leave the DOLFINx mesh and
-        become background cells; their vertices become EFG nodes; the next
-        layer are interface cells. The DOLFINx mesh is rebuilt from the
-        retained cells on the current geometry.
+        See :meth:`grow`, of which this is the first event.
+        """
+        return cls.grow(cls.finite_element(fe), converting, alpha_scale, quadrature_degree)
 
-        Args:
-            fe: FE mesh of the current configuration.
-            converting: (n_cells_owned,) bool.
-            alpha_scale, quadrature_degree: EFG settings (see :class:`EFGRegion`).
+    @classmethod
+    def grow(cls, old, converting, alpha_scale=DEFAULT_ALPHA_SCALE,
+             quadrature_degree=DEFAULT_EFG_QUADRATURE_DEGREE):
+        """A conversion event on ``old`` (plain FE or already coupled), paper Fig. 3.
+
+        Converting cells (``converting``: bool over the owned DOLFINx cells of
+        ``old``, FE or interface cells) plus one connective layer leave the DOLFINx
+        mesh and become background cells; their vertices become EFG nodes
+        (joining the EFG nodes of earlier events); the retained cells touching an
+        EFG node are interface cells. The DOLFINx mesh is rebuilt from the
+        retained cells on the current geometry (``create_submesh``: the partition
+        is kept). The topology work is done on the gathered global mesh (every
+        rank decides the same), each rank keeps its own cells.
+
+        Node identities across the event use *union ids*: ``[0, n_fe_global)``
+        the DOLFINx global dofs of ``old`` (FE nodes), ``n_fe_global + g`` its
+        EFG node g.
+
         Returns:
             (:class:`Discretization`, :class:`regions.LayerClassification` of the
-            gathered global mesh, dict of maps old -> new used for state transfer).
+            gathered DOLFINx cells, dict of maps old -> new for state transfer).
         """
-        comm = fe.comm
-        coords, cells, owner, starts, global_of_local = _gather_mesh(fe)
-        n_nodes = len(coords)
+        comm = old.comm
+        fe = old.fe
+        rank = comm.rank
+        imap = fe.V.dofmap.index_map
+        n_fe_global = imap.size_global
+        old_efg = old.efg
+        n_old_efg = old.n_efg
+        # Union id of every node of the old view.
+        fe_gid = imap.local_to_global(np.arange(fe.n_local, dtype=np.int32)).astype(np.int64)
+        old_uid = np.concatenate([np.where(old.dead, n_fe_global + np.maximum(old.dead_twin, 0), fe_gid),
+                                  n_fe_global + (old_efg.local_to_global if old_efg is not None
+                                                 else np.zeros(0, np.int64))]).astype(np.int64)
+        n_union = n_fe_global + n_old_efg
+        coords = np.zeros((n_union, 2))
+        x_old = old.coordinates()
+        fe_coords = np.vstack(comm.allgather(x_old[: fe.n_owned]))
+        coords[:n_fe_global] = fe_coords
+        if old_efg is not None:
+            coords[n_fe_global:] = old_efg.x
+        fe_owner = np.concatenate([np.full(n, r, np.int32) for r, n in enumerate(comm.allgather(fe.n_owned))])
+        node_owner = np.concatenate([fe_owner, np.searchsorted(old_efg.owner_starts, np.arange(n_old_efg),
+                                                               side="right").astype(np.int32) - 1
+                                     if old_efg is not None else np.zeros(0, np.int32)])
+        # Gathered DOLFINx cells (FE and interface) in union ids.
+        my_cells = old_uid[fe.cells[: fe.n_cells_owned]]
+        cell_lists = comm.allgather(my_cells)
+        cells = np.vstack(cell_lists)
+        owner = np.concatenate([np.full(len(c), r, np.int32) for r, c in enumerate(cell_lists)])
+        my_first = int(sum(len(c) for c in cell_lists[:rank]))
         converting = np.asarray(converting, dtype=bool)
+        if converting.shape != (fe.n_cells_owned,):
+            raise ValueError(f"converting must be a bool array over the {fe.n_cells_owned} owned DOLFINx cells")
         mask = np.concatenate(comm.allgather(converting))
-        layers = classify_layers(cells, n_nodes, mask)
-        efg_nodes = layers.efg_nodes
-        efg_id = np.full(n_nodes, -1, np.int64)
-        efg_id[efg_nodes] = np.arange(np.count_nonzero(efg_nodes))
-        efg_starts = np.array([np.count_nonzero(efg_nodes[: s]) for s in starts], np.int64)
-        background = (layers.cell_type >= CellType.CONNECTIVE)
-        my = owner == comm.rank
-        efg = EFGRegion(comm, coords[efg_nodes], efg_starts, efg_id[cells[background & my]],
-                        alpha_scale, quadrature_degree)
-        # Supports reaching across the interface layer: vertices of connective cells.
-        near_interface = np.zeros(n_nodes, dtype=bool)
-        near_interface[cells[layers.cell_type == CellType.CONNECTIVE].ravel()] = True
-        efg.interface_nodes[:] = near_interface[efg_nodes] & layers.efg_boundary_nodes.any()
+        existing = np.zeros(n_union, dtype=bool)
+        existing[n_fe_global:] = True
+        layers = classify_layers(cells, n_union, mask, existing)
+        # New EFG numbering: rank after rank, old EFG nodes first, then FE-born ones.
+        union_efg = np.flatnonzero(layers.efg_nodes)
+        order = np.lexsort((union_efg, union_efg < n_fe_global, node_owner[union_efg]))
+        union_efg = union_efg[order]
+        new_id = np.full(n_union, -1, np.int64)
+        new_id[union_efg] = np.arange(len(union_efg))
+        counts = np.bincount(node_owner[union_efg], minlength=comm.size)
+        efg_starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        # Background cells: earlier ones (kept on their rank) and the new ones.
+        background = layers.cell_type >= CellType.CONNECTIVE
+        old_bg = (new_id[n_fe_global + old_efg.cells] if old_efg is not None and len(old_efg.cells)
+                  else np.zeros((0, 4), np.int64))
+        my_new_bg = np.flatnonzero(background[my_first: my_first + fe.n_cells_owned]).astype(np.int32)
+        my_bg = np.vstack([old_bg, new_id[my_cells[my_new_bg]]]) if len(my_new_bg) else old_bg
+        efg = EFGRegion(comm, coords[union_efg], efg_starts, my_bg, alpha_scale, quadrature_degree)
+        bg_lists = comm.allgather(my_bg)
+        bg_cells = np.vstack(bg_lists)
+        bg_owner = np.concatenate([np.full(len(c), r, np.int32) for r, c in enumerate(bg_lists)])
+        # Supports reaching across the interface layer: vertices of background cells
+        # that touch the EFG boundary (the connective layer in a first event).
+        gamma = np.zeros(efg.n, dtype=bool)
+        gamma[new_id[np.flatnonzero(layers.efg_boundary_nodes)]] = True
+        near = gamma[bg_cells].any(axis=1)
+        efg.interface_nodes[np.unique(bg_cells[near])] = True
         efg.update_radii()
 
-        retained_global = np.flatnonzero(layers.retained_cells)
-        my_first = np.flatnonzero(my)[0] if np.any(my) else 0
-        local_retained = (np.flatnonzero(layers.retained_cells & my) - my_first).astype(np.int32)
-        maps = {"global_of_local": global_of_local, "efg_id": efg_id, "layers": layers,
-                "old_cell_of_new": None, "old_dof_of_new": None, "background_old_cells":
-                (np.flatnonzero(background & my) - my_first).astype(np.int32)}
-        any_retained = comm.allreduce(len(retained_global), op=MPI.MAX) > 0
-        # Background-cell edges (global EFG ids), replicated: which are billet boundary.
-        bg_cells = efg_id[cells[background]]
-        bg_owner = owner[background]
+        maps = {"layers": layers, "old_uid": old_uid, "n_fe_global": n_fe_global, "union_efg": union_efg,
+                "old_background_rows": np.arange(len(old_bg)),
+                "new_background_old_cells": my_new_bg,
+                "old_cell_type": layers.cell_type[my_first: my_first + fe.n_cells_owned],
+                "old_cell_of_new": None, "new_uid": None}
         bg_edges = np.stack([bg_cells, np.roll(bg_cells, -1, axis=1)], axis=2).reshape(-1, 2)
         bg_edge_owner = np.repeat(bg_owner, 4)
         n_efg = efg.n
         bg_keys = _edge_keys(bg_edges[:, 0], bg_edges[:, 1], n_efg)
-        unique, counts = np.unique(bg_keys, return_counts=True)
-        once = np.isin(bg_keys, unique[counts == 1])
+        unique, edge_counts = np.unique(bg_keys, return_counts=True)
+        once = np.isin(bg_keys, unique[edge_counts == 1])
+        retained = layers.retained_cells[my_first: my_first + fe.n_cells_owned]
+        any_retained = comm.allreduce(int(np.count_nonzero(retained)), op=MPI.MAX) > 0
 
         if not any_retained:
             edges = efg.global_to_local[bg_edges[once]]      # view index = local EFG index
-            disc = cls(comm, efg=efg, boundary=(edges, bg_edge_owner[once] == comm.rank))
-            # The communicator belongs to the DOLFINx mesh: keep it alive.
+            disc = cls(comm, efg=efg, boundary=(edges, bg_edge_owner[once] == rank))
             disc.parent = fe
+            maps["new_uid"] = union_efg[efg.local_to_global]
             return disc, layers, maps
 
+        local_retained = np.flatnonzero(retained).astype(np.int32)
         sub, cell_map, _, geom_map = dolfinx.mesh.create_submesh(fe.mesh, 2, local_retained)
         sub_fe = FEMesh(sub)
         parent_dof_of_geom = np.empty(len(fe.mesh.geometry.x), np.int64)
         parent_dof_of_geom[fe.dof_to_geom] = np.arange(fe.n_local)
         old_dof = parent_dof_of_geom[np.asarray(geom_map)[sub_fe.dof_to_geom]]
-        old_global = global_of_local[old_dof]
-        dead_twin = efg_id[old_global]
+        sub_uid = old_uid[old_dof]
+        dead_twin = new_id[sub_uid]
         cell_map = np.asarray(cell_map, np.int32)[: sub_fe.n_cells_local]
-        old_type = layers.cell_type[my_first + cell_map[: sub_fe.n_cells_owned]] if np.any(my) else \
-            np.zeros(0, np.int8)
+        old_type = maps["old_cell_type"][cell_map[: sub_fe.n_cells_owned]]
         tags_values = np.where(old_type == CellType.INTERFACE, INTERFACE_TAG, FE_TAG).astype(np.int32)
         tag_cells = np.arange(sub_fe.n_cells_owned, dtype=np.int32)
         tags = dolfinx.mesh.meshtags(sub, 2, tag_cells, tags_values)
@@ -230,17 +263,15 @@ class Discretization:
         shared_with_bg = both_dead & np.isin(keys, bg_keys)
         fe_view = np.where(twin_e >= 0, block_of_efg[np.maximum(twin_e, 0)], fe_edges)
         keep = ~shared_with_bg
-        # Interface-cell edges with two EFG vertices (replicated) close background edges.
-        if_cells_twin = twin
-        if_edges = np.stack([if_cells_twin, np.roll(if_cells_twin, -1, axis=1)], axis=2).reshape(-1, 2)
+        if_edges = np.stack([twin, np.roll(twin, -1, axis=1)], axis=2).reshape(-1, 2)
         if_edges = if_edges[np.all(if_edges >= 0, axis=1)]
         if_keys = np.concatenate(comm.allgather(_edge_keys(if_edges[:, 0], if_edges[:, 1], n_efg)))
         bg_boundary = once & ~np.isin(bg_keys, if_keys)
         bg_view = block_of_efg[bg_edges[bg_boundary]]
         edges = np.vstack([fe_view[keep], bg_view])
-        edge_owned = np.concatenate([sub_fe.boundary_edge_owned[keep], bg_edge_owner[bg_boundary] == comm.rank])
+        edge_owned = np.concatenate([sub_fe.boundary_edge_owned[keep], bg_edge_owner[bg_boundary] == rank])
         maps["old_cell_of_new"] = cell_map
-        maps["old_dof_of_new"] = old_dof
+        maps["new_uid"] = np.concatenate([sub_uid, union_efg[efg.local_to_global]])
         disc = cls(comm, fe=sub_fe, fe_tags=tags, efg=efg, dead_twin=dead_twin,
                    interface_cells=interface_cells, interface_vertices=interface_vertices,
                    boundary=(edges, edge_owned))

@@ -289,78 +289,98 @@ class RigidPlasticSolver:
 
     # -- conversion ----------------------------------------------------------------
     def convert(self, converting, alpha_scale=None, quadrature_degree=None):
-        """Convert FE cells to EFG on the current geometry (paper Fig. 3); the run goes on.
+        """A conversion event on the current geometry (paper Fig. 3); the run goes on.
 
-        The cells flagged in ``converting`` plus one connective layer become EFG
-        background cells, their vertices EFG nodes, the next layer interface
-        cells (:meth:`Discretization.coupled`). State transfer, documented rule:
+        The DOLFINx cells flagged in ``converting`` plus one connective layer
+        become EFG background cells, their vertices EFG nodes (joining those of
+        earlier events), the retained cells touching EFG nodes interface cells
+        (:meth:`Discretization.grow`). State transfer, documented rule:
 
-        * effective strain: the bilinear function through a cell's 2 x 2 Gauss
-          values is evaluated at the new quadrature points of the same cell
-          (background and interface cells keep their geometry). Gauss rules of
-          2 x 2 and more integrate it exactly, so the volume integral of the
-          strain, hence the mean strain of the converted region, is preserved
-          to round-off (plastic work, a nonlinear function of the strain, to
-          the interpolation error: see the tests);
-        * velocity: EFG parameters start from the old nodal velocities (the
-          initial guess of the next step); contact active sets, normals and
-          multipliers move with their nodes.
-
-        Only the first event of a run is supported so far (a discretisation
-        that already has EFG nodes raises ``ValueError``).
+        * effective strain: a cell keeps its quadrature-point history when it
+          keeps its rule (background and interface cells of earlier events); an
+          FE cell changing to the EFG rule gets the bilinear function through
+          its 2 x 2 Gauss values evaluated at the new points (same geometry).
+          Gauss rules of 2 x 2 and more integrate it exactly, so the volume
+          integral of the strain, hence the mean strain of the converted region,
+          is preserved to round-off (plastic work, a nonlinear function of the
+          strain, to the interpolation error: see the tests);
+        * velocity: new EFG parameters start from the FE nodal velocities, old
+          ones are kept (the initial guess of the next step); contact active
+          sets, normals and multipliers move with their nodes.
 
         Args:
-            converting: (n_cells_owned,) bool over the current FE cells.
-            alpha_scale, quadrature_degree: EFG settings (defaults of :class:`EFGRegion`).
+            converting: (n_cells_owned,) bool over the current DOLFINx cells.
+            alpha_scale, quadrature_degree: EFG settings (defaults of
+                :class:`EFGRegion`; an existing EFG region keeps its own).
         Returns:
-            dict: cells converted, EFG nodes, interface cells (global counts).
+            dict: stroke, cells converted, background cells, EFG nodes, interface
+            cells (global counts).
         """
         from .efg import DEFAULT_ALPHA_SCALE, DEFAULT_EFG_QUADRATURE_DEGREE
         from .kernels import quadrature_rule
         old = self.disc
-        if old.has_custom or not old.has_fe:
-            raise ValueError("convert() supports the first conversion of a pure FE model only")
+        if not old.has_fe:
+            raise ValueError("convert(): there is no FE region left to convert")
         fe = old.fe
         converting = np.asarray(converting, dtype=bool)
         if converting.shape != (fe.n_cells_owned,):
-            raise ValueError(f"converting must be a bool array over the {fe.n_cells_owned} owned FE cells")
-        new, layers, maps = Discretization.coupled(fe, converting, alpha_scale or DEFAULT_ALPHA_SCALE,
-                                                   quadrature_degree or DEFAULT_EFG_QUADRATURE_DEGREE)
+            raise ValueError(f"converting must be a bool array over the {fe.n_cells_owned} owned DOLFINx cells")
+        if old.has_custom:
+            alpha_scale, quadrature_degree = old.efg.alpha_scale, old.efg.quadrature_degree
+        new, layers, maps = Discretization.grow(old, converting, alpha_scale or DEFAULT_ALPHA_SCALE,
+                                                quadrature_degree or DEFAULT_EFG_QUADRATURE_DEGREE)
         comm = self.comm
-        n_global = len(layers.efg_nodes)
-        old_gid = maps["global_of_local"]
+        n_union = maps["n_fe_global"] + old.n_efg
+        old_uid, new_uid = maps["old_uid"], maps["new_uid"]
 
-        def global_array(values):
-            """Owned old nodal values gathered in global FE node order."""
-            return np.concatenate(comm.allgather(np.asarray(values)[: fe.n_owned]))
+        def union_array(values):
+            """Old nodal values (n_local_old, ...) -> the owners' values by union id."""
+            values = np.asarray(values, dtype=float)
+            out = np.zeros((n_union,) + values.shape[1:])
+            out[old_uid[old.owned]] = values[old.owned]
+            return comm.allreduce(out, op=MPI.SUM)
 
-        efg_old_gid = np.flatnonzero(layers.efg_nodes)
-        view_old_gid = np.concatenate([old_gid[maps["old_dof_of_new"]] if new.has_fe else np.zeros(0, np.int64),
-                                       efg_old_gid[new.efg.local_to_global]])
-        u_global = global_array(self.u.x.array.reshape(-1, 2))
-        u_fe = u_global[view_old_gid[: new.n_fe_local]] if new.has_fe else None
-        u_extra = u_global[efg_old_gid]
-        # Strain: bilinear through the 2 x 2 Gauss values, at the new points.
-        gauss = self.forms.quadrature_points()
+        u_union = union_array(self._u_blocks())
+        u_view = u_union[new_uid]
+        u_fe = None
+        if new.has_fe:
+            u_fe = u_view[: new.n_fe_local].copy()
+            u_fe[new.dead] = 0.0
+        u_extra = u_union[maps["union_efg"]]
+        # Strain.
         points, _ = quadrature_rule(new.efg.quadrature_degree)
-        transfer = _bilinear_transfer(gauss, points)
+        transfer = _bilinear_transfer(self.forms.quadrature_points(), points)
+        old_interface_row = np.full(fe.n_cells_owned, -1)
+        old_interface_row[old.interface_cells] = np.arange(len(old.interface_cells))
+        old_parts = {p["name"]: a for p, a in zip(old.parts, self.custom_strain)}
+
+        def custom_history(old_cells):
+            """EFG-rule strain of old DOLFINx cells (interface rows kept, FE cells transferred)."""
+            out = self.effective_strain[old_cells] @ transfer.T
+            rows = old_interface_row[old_cells]
+            if np.any(rows >= 0):
+                out[rows >= 0] = old_parts["interface"][rows[rows >= 0]]
+            return out
+
+        background = custom_history(maps["new_background_old_cells"])
+        if "efg" in old_parts:
+            background = np.vstack([old_parts["efg"], background])
+        strain_custom = [background]
         strain_fe = None
         if new.has_fe:
             strain_fe = self.effective_strain[maps["old_cell_of_new"]]
-        background = self.effective_strain[maps["background_old_cells"]] @ transfer.T
-        strain_custom = [background]
-        if comm.allreduce(len(new.interface_cells), op=MPI.MAX):
-            strain_custom.append(strain_fe[new.interface_cells] @ transfer.T)
+            if comm.allreduce(len(new.interface_cells), op=MPI.MAX):
+                strain_custom.append(custom_history(maps["old_cell_of_new"][new.interface_cells]))
         contact_old = self.contact
         dies, planes = contact_old.dies, contact_old.planes
-        state = [global_array(a.astype(float)) for a in contact_old.die_active]
-        multipliers = [global_array(m) for m in contact_old.die_multiplier]
+        active = [union_array(a.astype(float)) for a in contact_old.die_active]
+        multipliers = [union_array(m) for m in contact_old.die_multiplier]
         self._setup_discretization(new, strain_fe, strain_custom, u_fe, u_extra)
         self.contact = self._new_contact(dies, planes)
         self.contact.set_friction_state(np.zeros(new.n_local), self.friction_velocity)
         for k in range(len(dies)):
-            self.contact.die_active[k][:] = state[k][view_old_gid] > 0.5
-            self.contact.die_multiplier[k][:] = multipliers[k][view_old_gid]
+            self.contact.die_active[k][:] = active[k][new_uid] > 0.5
+            self.contact.die_multiplier[k][:] = multipliers[k][new_uid]
             self.contact.die_active[k][: new.n_fe_local][new.dead] = False
         self.contact.update_normals(new.coordinates())
         event = {"stroke_mm": self.stroke(),
@@ -368,7 +388,6 @@ class RigidPlasticSolver:
                  "background_cells": comm.allreduce(len(new.efg.cells), op=MPI.SUM),
                  "efg_nodes": new.n_efg,
                  "interface_cells": comm.allreduce(len(new.interface_cells), op=MPI.SUM)}
-        del n_global
         self.conversions.append(event)
         self.conversion_maps = maps
         return event

@@ -210,7 +210,7 @@ def test_conversion_mid_run_preserves_strain_and_load():
     # Strain integral over the background cells: before (FE 2 x 2) and after (EFG rule).
     part = solver.disc.parts[0]["data"]
     after = MPI.COMM_WORLD.allreduce(float(np.sum(solver.custom_strain[0] * part.weight)), op=MPI.SUM)
-    old_cells = solver.conversion_maps["background_old_cells"]
+    old_cells = solver.conversion_maps["new_background_old_cells"]
     before = MPI.COMM_WORLD.allreduce(float(np.sum(strain_fe[old_cells] * det[old_cells] * gauss_w)), op=MPI.SUM)
     assert abs(after / before - 1.0) < 1e-12
     work_after = MATERIAL.hardening(np.maximum(solver.custom_strain[0], 1e-3)) * \
@@ -263,14 +263,14 @@ def test_coupled_fe_block_equals_dolfinx_matrix():
 
 
 def test_adaptive_monitor_converts_barrelled_sides():
-    """Tight angle limits: the barrelling sides distort first, two boxes (3 x 3 test), one event."""
+    """Tight angle limits: the barrelling sides distort first, two boxes (3 x 3 test), then growth."""
     from dolfinx_efg.adaptive import AdaptiveConversion
     from dolfinx_efg.quality import ConversionCriteria
     fe = de.FEMesh(de.rectangular_billet(40.0, 40.0, 10, 10).mesh)
     solver = compression_solver(fe, 40.0, 0.3)
     monitor = AdaptiveConversion(solver, ConversionCriteria(min_angle=88.0, max_angle=92.0))
     events = []
-    for _ in range(5):
+    for _ in range(4):
         solver.advance(0.4)
         event = monitor.check()
         if event:
@@ -283,7 +283,16 @@ def test_adaptive_monitor_converts_barrelled_sides():
     assert left[2] < 20.0 < right[0]          # one box on each barrelled side
     assert event["cells_converted"] > 0 and event["interface_cells"] > 0
     assert solver.conversions == events
-    with pytest.raises(NotImplementedError, match="second conversion event"):
-        for _ in range(5):
-            solver.advance(0.4)
-            monitor.check()
+    # Later events grow the region; the run goes on with the volume kept.
+    volume0 = 1600.0
+    for _ in range(6):
+        solver.advance(0.4)
+        event = monitor.check()
+        if event:
+            events.append(event)
+    assert len(events) >= 2
+    assert events[-1]["efg_nodes"] > events[0]["efg_nodes"]
+    assert events[-1]["background_cells"] > events[0]["background_cells"]
+    # Measured -0.52 %: EFG nodes at the barrelled free sides lose volume (motion of the
+    # Lagrangian background cells and fold-over snaps; issue 5 notes).
+    assert abs(solver.volume() / volume0 - 1.0) < 1e-2
