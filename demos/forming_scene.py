@@ -1,0 +1,169 @@
+"""Shared driver of the forging and extrusion scenes (demo_forging.py, demo_extrusion.py).
+
+Runs a scene with ``--method {adaptive,fe,efg}`` and writes the outputs every
+scene shares: ``load_stroke.csv``, ``summary.json`` (the upsetting demo's keys
+plus ``conversions`` and ``stopped_by``), snapshot and contour PNGs at the
+snapshot strokes, and a ParaView time series. ``fe`` runs until the mesh fails
+(an inverted cell, a quality beyond the hard limits, or a diverging Newton
+solve) and reports where it stopped, as a plain FE code without remeshing
+would; ``adaptive`` converts distorted regions on the fly; ``efg`` is the
+full-meshless baseline on the same nodes.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+from mpi4py import MPI
+
+import dolfinx_efg as de
+from dolfinx_efg import output
+from dolfinx_efg.adaptive import AdaptiveConversion
+from dolfinx_efg.quality import ConversionCriteria, aspect_ratio, interior_angles, inverted_cells
+
+METHODS = ("adaptive", "fe", "efg")
+#: Beyond these a quadrilateral is useless for FE: the fe method stops there.
+HARD_MIN_ANGLE, HARD_MAX_ANGLE, HARD_MAX_ASPECT = 5.0, 175.0, 20.0
+
+
+def add_common_arguments(parser, stroke, step, friction=0.3):
+    parser.add_argument("--method", default="adaptive", help="adaptive, fe or efg")
+    parser.add_argument("--out", required=False, default=None, help="output directory")
+    parser.add_argument("--friction", type=float, default=friction, help="shear friction factor m on all tools")
+    parser.add_argument("--stroke", type=float, default=stroke, help="total die stroke (mm)")
+    parser.add_argument("--step", type=float, default=step, help="die stroke per step (mm)")
+    parser.add_argument("--alpha-scale", type=float, default=de.DEFAULT_ALPHA_SCALE)
+    parser.add_argument("--quadrature-degree", type=int, default=de.DEFAULT_EFG_QUADRATURE_DEGREE)
+    parser.add_argument("--min-angle", type=float, default=30.0, help="conversion limit (deg)")
+    parser.add_argument("--max-angle", type=float, default=150.0, help="conversion limit (deg)")
+    parser.add_argument("--max-aspect", type=float, default=3.5, help="conversion limit")
+    parser.add_argument("--max-interference", type=float, default=0.05,
+                        help="conversion limit: die interference / original edge length")
+    parser.add_argument("--no-output-files", action="store_true", help="skip PNGs and the time series")
+    parser.add_argument("--quiet", action="store_true")
+
+
+def check_common_arguments(parser, args):
+    if args.method not in METHODS:
+        parser.error(f"--method must be one of {', '.join(METHODS)}, got {args.method!r}")
+    if not (0.0 <= args.friction <= 1.0):
+        parser.error(f"--friction must be in [0, 1], got {args.friction}")
+    if not (args.stroke > 0.0 and 0.0 < args.step <= args.stroke):
+        parser.error("--stroke must be > 0 and --step in (0, stroke]")
+    try:
+        args.criteria = ConversionCriteria(args.min_angle, args.max_angle, args.max_aspect, args.max_interference)
+    except ValueError as error:
+        parser.error(f"conversion limits: {error}")
+
+
+def mesh_failure(solver):
+    """Why the FE mesh can no longer be used (None if it can)."""
+    disc = solver.disc
+    if not disc.has_fe:
+        return None
+    fe = disc.fe
+    cells = fe.cells[: fe.n_cells_owned]
+    x = fe.coordinates()
+    angles = interior_angles(x, cells)
+    bad = np.array([int(np.count_nonzero(inverted_cells(x, cells))),
+                    int(np.count_nonzero((angles.min(axis=1) < HARD_MIN_ANGLE) | (angles.max(axis=1) > HARD_MAX_ANGLE)
+                                         | (aspect_ratio(x, cells) > HARD_MAX_ASPECT)))])
+    bad = solver.comm.allreduce(bad, op=MPI.SUM)
+    if bad[0]:
+        return f"{bad[0]} inverted FE cell(s)"
+    if bad[1]:
+        return f"{bad[1]} FE cell(s) beyond the hard quality limits"
+    return None
+
+
+def run_scene(name, args, solver, snapshots, extra_summary=None, after_step=None):
+    """Advance to ``args.stroke`` with snapshots; returns (summary, strokes, loads)."""
+    comm = solver.comm
+    start = time.perf_counter()
+    volume_initial = solver.volume()
+    monitor = AdaptiveConversion(solver, args.criteria, args.alpha_scale, args.quadrature_degree) \
+        if args.method == "adaptive" else None
+    series = None
+    write_files = args.out is not None and not args.no_output_files
+    if write_files:
+        series = output.TimeSeries(args.out, name, comm)
+    speed = np.linalg.norm(solver.reference_die.velocity)
+    targets = sorted(set([s for s in snapshots if s < args.stroke] + [args.stroke]))
+    progress = None
+    if comm.rank == 0 and not args.quiet:
+        from tqdm import tqdm
+        progress = tqdm(total=args.stroke, unit="mm", desc=name, leave=False, file=sys.stderr)
+    stopped_by = None
+    solver.check_die_reaches(solver.reference_die, args.stroke)
+    for target in targets:
+        while solver.stroke() < target - 1e-9:
+            try:
+                record = solver.advance(min(args.step, target - solver.stroke()) / speed)
+            except de.NewtonDivergedError as error:
+                stopped_by = f"Newton failure: {error}"
+                break
+            if progress is not None:
+                progress.update(record.dt * speed)
+                progress.set_postfix(stroke=f"{solver.stroke():.2f}", newton=record.iterations)
+            if monitor is not None:
+                event = monitor.check()
+                if event and comm.rank == 0 and not args.quiet:
+                    print(f"conversion at {event['stroke_mm']:.3f} mm: {event['cells_converted']} cells, "
+                          f"{event['efg_nodes']} EFG nodes, {event['interface_cells']} interface cells",
+                          file=sys.stderr)
+            if after_step is not None:
+                after_step(solver)
+            if args.method == "fe":
+                stopped_by = mesh_failure(solver)
+            if stopped_by:
+                break
+        if stopped_by:
+            break
+        if write_files:
+            tag = f"{target:.2f}mm"
+            output.plot_snapshot(f"{args.out}/snapshot_{tag}.png", solver, f"{name}, {args.method}")
+            output.plot_quadrature_field(f"{args.out}/effective_strain_{tag}.png", solver, "effective_strain",
+                                         "effective strain")
+            output.plot_quadrature_field(f"{args.out}/effective_stress_{tag}.png", solver, "effective_stress",
+                                         "effective stress (MPa)")
+            series.write(solver, solver.time)
+    if progress is not None:
+        progress.close()
+    if series is not None:
+        series.close()
+    wall = time.perf_counter() - start
+    strokes = np.array([r.stroke for r in solver.history])
+    loads = np.array([r.load for r in solver.history])
+    disc = solver.disc
+    volume_final = solver.volume()
+    summary = {
+        "method": args.method, "friction": args.friction, "step": args.step,
+        "steps": len(solver.history), "newton_iterations": solver.total_iterations, "wall_time_s": wall,
+        "volume_initial": volume_initial, "volume_final": volume_final,
+        "volume_change": volume_final / volume_initial - 1.0,
+        "n_fe_cells": comm.allreduce(len(disc.fe_cells), op=MPI.SUM), "n_efg_nodes": disc.n_efg,
+        "n_interface_cells": comm.allreduce(len(disc.interface_cells), op=MPI.SUM), "ranks": comm.size,
+        "final_stroke_mm": solver.stroke(), "final_load": float(loads[-1]) if len(loads) else 0.0,
+        "contact_nodes": dict(zip((d.name for d in solver.contact.dies), solver.contact.active_counts())),
+        "conversions": solver.conversions, "stopped_by": stopped_by,
+        "timings_s": solver.timings(),
+    }
+    summary.update(extra_summary or {})
+    if args.out is not None:
+        output.write_load_stroke(f"{args.out}/load_stroke.csv", strokes, loads, comm)
+        output.write_summary(f"{args.out}/summary.json", summary, comm)
+        output.plot_load_stroke(f"{args.out}/load_stroke.png", strokes, loads, f"{name}, {args.method}",
+                                summary.get("load_unit", "N"), None, comm)
+    return summary, strokes, loads
+
+
+def make_discretization(args, fe_mesh):
+    if args.method == "efg":
+        return de.Discretization.element_free(fe_mesh, args.alpha_scale, args.quadrature_degree)[0]
+    return fe_mesh
+
+
+def new_parser(description):
+    return argparse.ArgumentParser(description=description)

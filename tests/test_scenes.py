@@ -1,0 +1,57 @@
+"""The paper's scenes: adaptive runs convert, keep volume and reach the stroke; fe stops where it fails."""
+import json
+import os
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+import demo_extrusion
+import demo_forging
+
+
+def shared_dir(factory, name):
+    path = str(factory.mktemp(name)) if MPI.COMM_WORLD.rank == 0 else None
+    return MPI.COMM_WORLD.bcast(path)
+
+
+def test_extrusion_adaptive_full_stroke(tmp_path_factory):
+    out = shared_dir(tmp_path_factory, "extrusion")
+    summary, strokes, loads = demo_extrusion.main(["--method", "adaptive", "--out", out, "--quiet",
+                                                   "--no-output-files"])
+    assert summary["final_stroke_mm"] == pytest.approx(2.84)
+    assert summary["stopped_by"] is None
+    assert len(summary["conversions"]) >= 2           # ram fillet and die fillet, as in the paper
+    assert abs(summary["volume_change"]) <= 1e-2
+    assert np.all(np.diff(strokes) > 0) and np.all(loads[1:] > 0)
+    if MPI.COMM_WORLD.rank == 0:
+        rows = np.loadtxt(os.path.join(out, "velocity_profiles.csv"), delimiter=",", skiprows=1)
+        assert set(np.unique(rows[:, 0])) == {2.0, 13.0}
+        # Below the ram (r < 10) metal moves down; at z = 2 the orifice flow is faster than the ram.
+        below = rows[(rows[:, 0] == 2.0) & (rows[:, 1] < 8.0)]
+        assert np.all(below[:, 2] < 0.0) and below[:, 2].min() < -1.0
+        with open(os.path.join(out, "summary.json")) as f:
+            assert json.load(f)["conversions"] == summary["conversions"]
+
+
+def test_extrusion_fe_stops_when_the_mesh_fails():
+    summary, _, _ = demo_extrusion.main(["--method", "fe", "--quiet", "--no-output-files"])
+    assert summary["stopped_by"] is not None
+    assert summary["final_stroke_mm"] < 2.84
+    assert summary["conversions"] == []
+
+
+def test_forging_adaptive_converts_both_fillets():
+    summary, _, _ = demo_forging.main(["--method", "adaptive", "--stroke", "2.0", "--quiet", "--no-output-files"])
+    assert summary["stopped_by"] is None
+    first = summary["conversions"][0]
+    assert len(first["boxes"]) == 2                   # two separate regions, one per punch fillet
+    left, right = sorted(first["boxes"])
+    assert left[2] < 20.0 < right[0]
+    assert abs(summary["volume_change"]) <= 1e-2
+
+
+def test_scene_rejects_bad_method(capsys):
+    with pytest.raises(SystemExit):
+        demo_forging.parse_args(["--method", "magic"])
+    assert "--method" in capsys.readouterr().err
