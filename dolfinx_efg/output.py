@@ -254,7 +254,7 @@ def plot_snapshot(path, solver, title=None, figsize=(6.0, 5.0), dpi=120):
             ax.set_aspect("equal")
             ax.set_xlabel("r (mm)" if solver.axisymmetric else "x (mm)")
             ax.set_ylabel("z (mm)" if solver.axisymmetric else "y (mm)")
-            ax.legend(loc="upper right", fontsize=7, framealpha=0.85)
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, fontsize=7, frameon=False)
             text = f"stroke {stroke:.3f} mm"
             ax.set_title(f"{title}, {text}" if title else text)
             fig.tight_layout()
@@ -335,7 +335,7 @@ def plot_quadrature_field(path, solver, field, label, figsize=(6.0, 5.0), dpi=12
             ax.set_xlabel("r (mm)" if solver.axisymmetric else "x (mm)")
             ax.set_ylabel("z (mm)" if solver.axisymmetric else "y (mm)")
             ax.set_title(f"{label}, stroke {stroke:.3f} mm")
-            fig.colorbar(filled, ax=ax, label=f"{label} ({unit})")
+            fig.colorbar(filled, ax=ax, label=f"{label} ({unit})", shrink=0.85)
             fig.tight_layout()
             fig.savefig(path, dpi=dpi)
         finally:
@@ -354,6 +354,9 @@ def _format_rows(array, fmt="%.17g"):
     if array.size == 0:
         return ""
     rows = array.reshape(len(array), -1)
+    if rows.shape[1] == 1:                 # scalars: 16 a line
+        flat = rows.ravel()
+        rows = [flat[i: i + 16] for i in range(0, len(flat), 16)]
     return "\n".join(" ".join(fmt % value for value in row) for row in rows)
 
 

@@ -30,3 +30,16 @@ def test_efg_cost_writes_its_report(tmp_path_factory):
     if MPI.COMM_WORLD.rank == 0:
         with open(os.path.join(out, "efg_cost.json")) as f:
             assert len(json.load(f)) == 4
+
+
+def test_cost_vs_efg_writes_its_report(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("cost")) if MPI.COMM_WORLD.rank == 0 else None
+    out = MPI.COMM_WORLD.bcast(out)
+    report = load("cost_vs_efg").main(["--out", out, "--scenes", "extrusion", "--stroke", "0.18"])
+    r = report["extrusion"]
+    assert r["ratio"] == r["efg_wall_s"] / r["adaptive_wall_s"] and r["ratio"] > 1.0
+    assert r["efg"]["final_stroke_mm"] == r["adaptive"]["final_stroke_mm"] == 0.18
+    assert r["paper_ratio"] == 1059.8 / 163.6
+    if MPI.COMM_WORLD.rank == 0:
+        with open(os.path.join(out, "cost_vs_efg.json")) as f:
+            assert set(json.load(f)) == {"extrusion"}

@@ -1,0 +1,65 @@
+"""CPU cost of the adaptive coupling against the full-meshless method (issue 6).
+
+    .venv/bin/python benchmarks/cost_vs_efg.py --out results/cost_vs_efg [--scenes forging,extrusion]
+
+Runs each paper scene with ``--method efg`` and ``--method adaptive`` on the same
+initial nodes, one after the other in this process, and writes
+``cost_vs_efg.json``: ``{"forging": {"efg_wall_s", "adaptive_wall_s", "ratio", ...},
+"extrusion": {...}}`` with wall times, the ratio efg / adaptive, Newton iterations,
+time per iteration split into assembly and solve, dof counts and the final stroke,
+compared with the paper's ratios (3.1 forging, 6.5 extrusion).
+"""
+import argparse
+import json
+import os
+import sys
+
+from mpi4py import MPI
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "demos"))
+
+import demo_extrusion  # noqa: E402
+import demo_forging  # noqa: E402
+
+PAPER_RATIO = {"forging": 1246.6 / 400.8, "extrusion": 1059.8 / 163.6}
+SCENES = {"forging": demo_forging, "extrusion": demo_extrusion}
+
+
+def measure(module, method, extra):
+    summary, _, _ = module.main(["--method", method, "--quiet", "--no-output-files"] + extra)
+    its = max(summary["newton_iterations"], 1)
+    t = summary["timings_s"]
+    return {"wall_s": summary["wall_time_s"], "newton_iterations": summary["newton_iterations"],
+            "assembly_ms_per_iteration": 1e3 * t["assembly"] / its, "solve_ms_per_iteration": 1e3 * t["solve"] / its,
+            "final_stroke_mm": summary["final_stroke_mm"], "stopped_by": summary["stopped_by"],
+            "efg_nodes": summary["n_efg_nodes"], "fe_cells": summary["n_fe_cells"],
+            "conversions": len(summary["conversions"]), "volume_change": summary["volume_change"]}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results/cost_vs_efg")
+    parser.add_argument("--scenes", default="forging,extrusion")
+    parser.add_argument("--stroke", type=float, default=None, help="shorter stroke (mm) for a quick check")
+    args = parser.parse_args(argv)
+    report = {}
+    for name in args.scenes.split(","):
+        extra = [] if args.stroke is None else ["--stroke", str(args.stroke)]
+        efg = measure(SCENES[name], "efg", extra)
+        adaptive = measure(SCENES[name], "adaptive", extra)
+        report[name] = {"efg_wall_s": efg["wall_s"], "adaptive_wall_s": adaptive["wall_s"],
+                        "ratio": efg["wall_s"] / adaptive["wall_s"], "paper_ratio": PAPER_RATIO[name],
+                        "efg": efg, "adaptive": adaptive}
+    if MPI.COMM_WORLD.rank == 0:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "cost_vs_efg.json"), "w") as f:
+            json.dump(report, f, indent=2)
+        for name, r in report.items():
+            print(f"{name:9s} efg {r['efg_wall_s']:8.1f} s  adaptive {r['adaptive_wall_s']:7.1f} s  "
+                  f"ratio {r['ratio']:5.1f} (paper {r['paper_ratio']:.1f})")
+    return report
+
+
+if __name__ == "__main__":
+    main()
