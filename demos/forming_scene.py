@@ -127,7 +127,7 @@ def run_scene(name, args, solver, snapshots, extra_summary=None, after_step=None
             output.plot_quadrature_field(f"{args.out}/effective_strain_{tag}.png", solver, "effective_strain",
                                          "effective strain")
             output.plot_quadrature_field(f"{args.out}/effective_stress_{tag}.png", solver, "effective_stress",
-                                         "effective stress (MPa)")
+                                         "effective stress")
             series.write(solver, solver.time)
     if progress is not None:
         progress.close()

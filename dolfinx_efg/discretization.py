@@ -231,16 +231,19 @@ class Discretization:
         if not any_retained:
             edges = efg.global_to_local[bg_edges[once]]      # view index = local EFG index
             disc = cls(comm, efg=efg, boundary=(edges, bg_edge_owner[once] == rank))
-            disc.parent = fe
+            disc.parent = old        # keeps every earlier DOLFINx mesh (and its communicator) alive
             maps["new_uid"] = union_efg[efg.local_to_global]
             return disc, layers, maps
 
         local_retained = np.flatnonzero(retained).astype(np.int32)
         sub, cell_map, _, geom_map = dolfinx.mesh.create_submesh(fe.mesh, 2, local_retained)
         sub_fe = FEMesh(sub)
-        parent_dof_of_geom = np.empty(len(fe.mesh.geometry.x), np.int64)
+        parent_dof_of_geom = np.full(len(fe.mesh.geometry.x), -1, np.int64)
         parent_dof_of_geom[fe.dof_to_geom] = np.arange(fe.n_local)
         old_dof = parent_dof_of_geom[np.asarray(geom_map)[sub_fe.dof_to_geom]]
+        if np.any(old_dof < 0):
+            raise RuntimeError("conversion: a vertex of the rebuilt mesh has no dof in the old mesh "
+                               "(DOLFINx submesh geometry map); please report with the rank count")
         sub_uid = old_uid[old_dof]
         dead_twin = new_id[sub_uid]
         cell_map = np.asarray(cell_map, np.int32)[: sub_fe.n_cells_local]
@@ -275,7 +278,7 @@ class Discretization:
         disc = cls(comm, fe=sub_fe, fe_tags=tags, efg=efg, dead_twin=dead_twin,
                    interface_cells=interface_cells, interface_vertices=interface_vertices,
                    boundary=(edges, edge_owned))
-        disc.parent = fe
+        disc.parent = old            # the submesh needs its parent meshes alive
         return disc, layers, maps
 
     # -- what exists ------------------------------------------------------------
@@ -411,7 +414,7 @@ class Discretization:
         self.contact_blocks, self.contact_weights = self._with_contact_rows(blocks, weights, 1.0,
                                                                             constrained_edges)
         self.parts = [self._background_part(blocks_of_col)]
-        if len(self.interface_cells) or self.comm.allreduce(len(self.interface_cells), op=MPI.MAX):
+        if self.comm.allreduce(len(self.interface_cells), op=MPI.MAX):   # collective on every rank
             self.parts.append(self._interface_part(blocks_of_col))
 
     def _with_contact_rows(self, blocks, weights, radius_factor, constrained_edges):

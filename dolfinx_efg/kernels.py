@@ -220,6 +220,10 @@ class RigidPlasticKernel:
             or None, tangent (nc, 2k, 2k) or None, effective rate (nc, nq) 1/s).
         """
         m = self.m
+        if data.n_cells == 0:                  # a rank without cells of this kind
+            k2 = 2 * data.blocks.shape[1]
+            return (0.0, np.zeros((0, k2)) if need_vector or need_matrix else None,
+                    np.zeros((0, k2, k2)) if need_matrix else None, np.zeros(data.weight.shape))
         ue = u_blocks[data.blocks].reshape(data.n_cells, -1)                 # (nc, 2k)
         B = self.strain_matrix(data.phi, data.grad, data.radius)             # (nc, nq, ns, 2k)
         e = np.einsum("cqsd,cd->cqs", B, ue)

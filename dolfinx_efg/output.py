@@ -441,7 +441,9 @@ class TimeSeries:
         Args:
             solver: :class:`dolfinx_efg.solver.RigidPlasticSolver` on this
                 series' communicator.
-            time: time value of the step (s); default ``solver.time``.
+            time: time value of the step (s); default ``solver.time``. Times
+                must not decrease; steps at equal times (before and after a
+                conversion event) are kept, ParaView shows one of them.
 
         Returns:
             dict with the step index, its time and the paths written (``fe``:
@@ -454,6 +456,8 @@ class TimeSeries:
         t = float(solver.time if time is None else time)
         if not np.isfinite(t):
             raise ValueError(f"time must be finite, got {time!r}")
+        if step and t < self._last_time:
+            raise ValueError(f"time {t!r} s is before the previous step's {self._last_time!r} s")
         disc = solver.disc
         fe_name = f"{self.basename}_{step:04d}.xdmf" if disc.has_fe else None
         efg_name = f"{self.basename}_efg_{step:04d}.xdmf" if disc.has_custom else None
@@ -479,6 +483,7 @@ class TimeSeries:
 
         _on_root(self.comm, finish)
         self._count = step + 1
+        self._last_time = t
         self.comm.barrier()
         return {"step": step, "time": t,
                 "fe": os.path.join(self.directory, fe_name) if fe_name else None,

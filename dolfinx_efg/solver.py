@@ -582,19 +582,27 @@ class RigidPlasticSolver:
                           f"(residual {residual_norm:.3e}, correction {correction:.3e} mm/s)")
 
     def _line_search(self):
-        """Backtracking on the energy-rate functional; applies s * du to u, returns s."""
+        """Backtracking on the energy-rate functional; applies s * du to u, returns s.
+
+        Never accepts an increase of the functional: with the regularised rate
+        (rate_0 = 1 % of the reference) the Newton step overshoots by up to
+        (rate / rate_0)^2 in cells that turn rigid, so the admissible step can be
+        far below 1/128; accepting a failed step there makes the iterates run
+        away (and the tangent singular). No decrease at 2^-40: the step is cut back.
+        """
         du = self.du.getArray(readonly=True)
         u0 = self.get_velocity()
         slope = -self.b.dot(self.du)  # b holds -r, so r . du = -(b . du)
         energy0 = self._energy()
         step = 1.0
-        for _ in range(8):
+        for _ in range(40):
             self.set_velocity(u0 + step * du)
             energy = self._energy()
             if np.isfinite(energy) and energy <= energy0 + 1e-4 * step * slope + 1e-14 * abs(energy0):
                 return step
             step *= 0.5
-        return step * 2.0
+        self.set_velocity(u0)
+        raise _StepFailed("line search found no decrease of the functional along the Newton direction")
 
     # -- stepping ----------------------------------------------------------------
     def _solve_at(self, x, strain_fe, strain_custom, displacement_dies):

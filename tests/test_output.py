@@ -99,8 +99,8 @@ def test_plot_quadrature_field(model, field, out_dir):
     n_points = COMM.allreduce(values.size, op=MPI.SUM)
     lo = COMM.allreduce(values.min() if values.size else np.inf, op=MPI.MIN)
     hi = COMM.allreduce(values.max() if values.size else -np.inf, op=MPI.MAX)
-    x = solver.disc.coordinates()
-    x_lo, x_hi = COMM.allreduce(x.min(axis=0), op=MPI.MIN), COMM.allreduce(x.max(axis=0), op=MPI.MAX)
+    x = np.vstack(COMM.allgather(solver.disc.coordinates()))
+    x_lo, x_hi = x.min(axis=0), x.max(axis=0)
     if COMM.rank != 0:
         assert plotted is None
         return
@@ -237,6 +237,12 @@ def test_time_series_through_a_conversion(out_dir):
         states.append(snapshot_state(solver))
         if time is not None:
             states[-1]["time"] = time
+        disc = solver.disc                      # the cell data behind the DG0 functions
+        strain, stress, tag = output.TimeSeries._cell_means(solver)
+        assert np.count_nonzero(tag == 2) == len(disc.interface_cells)
+        assert np.count_nonzero(tag == 1) == len(disc.fe_cells) == disc.fe.n_cells_owned - len(disc.interface_cells)
+        np.testing.assert_allclose(strain[disc.fe_cells], solver.effective_strain[disc.fe_cells].mean(axis=1))
+        assert np.all(stress > 0)
 
     write(0.0)
     solver.run(0.4, 0.4)
@@ -263,6 +269,14 @@ def test_time_series_through_a_conversion(out_dir):
     check_collection(series, states)
     with pytest.raises(RuntimeError, match="after close"):
         series.write(solver)
+
+
+def test_time_series_rejects_decreasing_times(model, out_dir):
+    series = output.TimeSeries(os.path.join(out_dir, f"decreasing_{model[0]}"), "run", COMM)
+    series.write(model[1], 1.0)
+    with pytest.raises(ValueError, match="before the previous"):
+        series.write(model[1], 0.5)
+    series.close()
 
 
 @pytest.mark.parametrize("kind", ["fe", "efg"])
