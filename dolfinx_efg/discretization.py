@@ -325,12 +325,19 @@ class Discretization:
         if self.fe is not None:
             out[: self.n_fe_local] = self.fe.sum_to_owners(values[: self.n_fe_local])
         if self.efg is not None:
-            # Local EFG orders differ between ranks: reduce in the global order.
-            l2g = self.efg.local_to_global
-            total = np.zeros((self.n_efg,) + values.shape[1:])
-            total[l2g] = values[self.n_fe_local:]
-            out[self.n_fe_local:] = self.comm.allreduce(total, op=MPI.SUM)[l2g]
+            out[self.n_fe_local:] = self._efg_allreduce(values[self.n_fe_local:])
         return out
+
+    def _efg_allreduce(self, local_values):
+        """Sum over ranks of (n_efg, ...) values given in this rank's local EFG order.
+
+        Local EFG orders differ between ranks, so the reduction is done in the
+        global order and the result returned in the local one.
+        """
+        l2g = self.efg.local_to_global
+        total = np.zeros((self.n_efg,) + local_values.shape[1:])
+        total[l2g] = local_values
+        return self.comm.allreduce(total, op=MPI.SUM)[l2g]
 
     def owner_values(self, values: np.ndarray) -> np.ndarray:
         """Every node gets its owner's value (collective)."""
@@ -342,10 +349,7 @@ class Discretization:
             ex = values[self.n_fe_local:]
             mask = self.owned[self.n_fe_local:]
             masked = np.where(mask.reshape((-1,) + (1,) * (ex.ndim - 1)), ex, 0.0)
-            l2g = self.efg.local_to_global
-            total = np.zeros((self.n_efg,) + values.shape[1:])
-            total[l2g] = masked
-            out[self.n_fe_local:] = self.comm.allreduce(total, op=MPI.SUM)[l2g]
+            out[self.n_fe_local:] = self._efg_allreduce(masked)
         return out
 
     def node_velocity(self, u_blocks: np.ndarray) -> np.ndarray:
