@@ -374,21 +374,49 @@ class Discretization:
         """Contact terms ``(idx (n, 1), values)`` -> block-level terms through the contact rows.
 
         Residual values (n, 2) become (n, 2k) = w (x) f; tangent values
-        (n, 2, 2) become (n, 2k, 2k) = (w w^T) (x) K.
+        (n, 2, 2) become (n, 2k, 2k) = (w w^T) (x) K, each node's row cut to
+        its own nonzero weights (FE nodes: one block; EFG nodes: their
+        boundary average). The block arrays are reused while the same nodes
+        are constrained, so :class:`CoupledSystem` can pre-sum their entries.
         """
         out = []
         for idx, values in node_terms:
             nodes = idx[:, 0]
-            blocks, w = self.contact_blocks[nodes], self.contact_weights[nodes]
-            if blocks.shape[1] == 1:
+            if self.contact_blocks.shape[1] == 1:
+                blocks, w = self.contact_blocks[nodes], self.contact_weights[nodes]
                 out.append((blocks, values.reshape(len(nodes), -1) if not matrix else values))
                 continue
-            if matrix:
-                v = np.einsum("na,nb,nij->naibj", w, w, values).reshape(len(nodes), 2 * w.shape[1], -1)
-            else:
-                v = (w[:, :, None] * values[:, None, :]).reshape(len(nodes), -1)
-            out.append((blocks, v))
+            for rows, blocks, w in self._contact_groups(nodes):
+                v = values[rows]
+                if matrix:
+                    v = np.einsum("na,nb,nij->naibj", w, w, v).reshape(len(rows), 2 * w.shape[1], -1)
+                else:
+                    v = (w[:, :, None] * v[:, None, :]).reshape(len(rows), -1)
+                out.append((blocks, v))
         return out
+
+    def _contact_groups(self, nodes):
+        """Constrained nodes grouped as single-block rows and wider (EFG) rows, each cut to its width.
+
+        Returns:
+            list of (positions in ``nodes``, blocks (n, k_group) int32, weights (n, k_group)).
+        """
+        cache = getattr(self, "_contact_group_cache", None)
+        if cache is not None and cache[0] is self.contact_blocks and np.array_equal(cache[1], nodes):
+            return cache[2]
+        weights = self.contact_weights[nodes]
+        real = weights != 0.0
+        count = real.sum(axis=1)
+        columns = np.argsort(~real, axis=1, kind="stable")     # nonzero weights first
+        groups = []
+        for rows in (np.flatnonzero(count <= 1), np.flatnonzero(count > 1)):
+            if rows.size:
+                width = max(int(count[rows].max()), 1)
+                cols = columns[rows, :width]
+                groups.append((rows, np.ascontiguousarray(self.contact_blocks[nodes[rows][:, None], cols]),
+                               weights[rows[:, None], cols]))
+        self._contact_group_cache = (self.contact_blocks, nodes.copy(), groups)
+        return groups
 
     # -- integration cells ------------------------------------------------------
     def update(self, x=None, constrained_edges=None):

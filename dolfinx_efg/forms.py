@@ -90,8 +90,19 @@ class RigidPlasticForms:
         compile = dolfinx.fem.form
         self.energy = [compile(energy_plastic), compile(energy_volume)]
         self.residual = [compile(residual_plastic), compile(residual_volume)]
-        self.jacobian = [compile(ufl.derivative(residual_plastic, u, du)),
-                         compile(ufl.derivative(residual_volume, u, du))]
+        # Newton tangent split as secant (Picard) part + rank-one part along the
+        # current rate direction, d2 psi = h s^((m-1)/2)/2 D2(rate2) + theta h (m-1)/4
+        # s^((m-3)/2) D(rate2) D(rate2); theta = 1 is the exact derivative of the
+        # residual. For m ~ 0 the rank-one part nearly cancels the secant part along
+        # the rate direction (eigenvalue ~ rate_0^2 / rate^2), so early Newton steps
+        # are huge; the solver takes theta = 0 after a damped step (see solver).
+        #: Weight theta of the rank-one part of the tangent (1: exact Newton).
+        self.rank_one_weight = dolfinx.fem.Constant(mesh, 1.0)
+        rate2_v, rate2_du = ufl.derivative(rate2, u, v), ufl.derivative(rate2, u, du)
+        secant = 0.5 * h * regularised2 ** ((m - 1.0) / 2.0) * ufl.derivative(rate2_v, u, du)
+        rank_one = 0.25 * (m - 1.0) * h * regularised2 ** ((m - 3.0) / 2.0) * rate2_du * rate2_v
+        jacobian_plastic = (secant + self.rank_one_weight * rank_one) * weight * dx_plastic
+        self.jacobian = [compile(jacobian_plastic), compile(ufl.derivative(residual_volume, u, du))]
         self.rate_expression = dolfinx.fem.Expression(ufl.sqrt(rate2), self.quadrature_points())
 
     def kinematics(self, u):

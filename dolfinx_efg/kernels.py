@@ -28,7 +28,7 @@ loop over cells or points.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import basix
 import numpy as np
@@ -120,10 +120,53 @@ class ShapeData:
     grad0: np.ndarray
     weight0: np.ndarray
     radius0: np.ndarray
+    _chunks: list = field(default=None, repr=False, compare=False)
 
     @property
     def n_cells(self) -> int:
         return self.blocks.shape[0]
+
+    def chunks(self, max_chunks: int = 4):
+        """Cells grouped by how many blocks really reach them, each group padded to its own k.
+
+        A column is real where any shape value or gradient (plastic points or
+        reduced point) is nonzero; padding columns are all zero. Cells are
+        sorted by their real count and split at its quartiles. Computed once
+        per object (shape data are rebuilt when the nodes move).
+
+        Returns:
+            list of (cell indices (n,) int32, :class:`ShapeData` of those cells).
+        """
+        if self._chunks is not None:
+            return self._chunks
+        nc, k = self.blocks.shape
+        if nc == 0:
+            self._chunks = [(np.zeros(0, np.int32), self)]
+            return self._chunks
+        real = ((self.phi != 0).any(axis=1) | (self.grad != 0).any(axis=(1, 3))
+                | (self.phi0 != 0) | (self.grad0 != 0).any(axis=2))                # (nc, k)
+        counts = np.maximum(real.sum(axis=1), 1)
+        # Real columns first (stable), so a chunk keeps columns [:k_chunk].
+        columns = np.argsort(~real, axis=1, kind="stable")
+        order = np.argsort(counts, kind="stable").astype(np.int32)
+        bounds = np.unique(np.quantile(counts[order], np.linspace(0, 1, max_chunks + 1)[1:],
+                                       method="higher").astype(int))
+        self._chunks = []
+        lower = 0
+        for bound in bounds:
+            cells = order[(counts[order] > lower) & (counts[order] <= bound)]
+            lower = bound
+            if cells.size == 0:
+                continue
+            cols = columns[cells, :bound]                                      # (n, k_chunk)
+            rows = cells[:, None]
+            at_points = (cells[:, None, None], np.arange(self.phi.shape[1])[None, :, None], cols[:, None, :])
+            self._chunks.append((cells, ShapeData(
+                blocks=np.ascontiguousarray(self.blocks[rows, cols]), phi=self.phi[at_points],
+                grad=self.grad[at_points], weight=self.weight[cells], radius=self.radius[cells],
+                phi0=self.phi0[rows, cols], grad0=self.grad0[rows, cols],
+                weight0=self.weight0[cells], radius0=self.radius0[cells])))
+        return self._chunks
 
 
 def pad_shape_rows(phi, dphi_dx, dphi_dy, n_cells: int, points_per_cell: int):
@@ -203,8 +246,35 @@ class RigidPlasticKernel:
             B[..., 2, :, 0] = phi / radius[..., None]
         return B.reshape(shape[:-1] + (self.n_strain, 2 * k))
 
+    def _strain_rates(self, data: ShapeData, ue: np.ndarray):
+        """Strain-rate components e = B u at the plastic points without forming B.
+
+        Args:
+            ue: (nc, k, 2) cell velocities (mm/s).
+
+        Returns:
+            (e (nc, nq, n_strain) in the row order of :meth:`strain_matrix`,
+            hoop shape values phi / r (nc, nq, k) or None).
+        """
+        # L[c, q, i, j] = d u_j / d x_i
+        L = np.einsum("cqki,ckj->cqij", data.grad, ue)
+        shear = (L[..., 1, 0] + L[..., 0, 1]) / SQRT2
+        if self.axisymmetric:
+            hoop_phi = data.phi / data.radius[..., None]
+            hoop = np.einsum("cqk,ck->cq", hoop_phi, ue[..., 0])
+            return np.stack([L[..., 0, 0], L[..., 1, 1], hoop, shear], axis=2), hoop_phi
+        return np.stack([L[..., 0, 0], L[..., 1, 1], shear], axis=2), None
+
+    def _penalty_row(self, data: ShapeData):
+        """C^T B at the reduced point, (nc, 2k) component-fastest (eq. 26/28)."""
+        g0x = data.grad0[..., 0]
+        if self.axisymmetric:
+            g0x = g0x + data.phi0 / data.radius0[:, None]
+        return np.stack([g0x, data.grad0[..., 1]], axis=2).reshape(data.n_cells, -1)
+
     def evaluate(self, data: ShapeData, u_blocks: np.ndarray, hardening: np.ndarray,
-                 limiting_rate: float, penalty: float, need_vector=True, need_matrix=True):
+                 limiting_rate: float, penalty: float, need_vector=True, need_matrix=True,
+                 rank_one_weight: float = 1.0):
         """Integrate the functional over the cells of ``data``.
 
         Args:
@@ -214,42 +284,100 @@ class RigidPlasticKernel:
             limiting_rate: rate_0 (1/s).
             penalty: alpha (MPa s).
             need_vector, need_matrix: what to compute.
+            rank_one_weight: theta of the tangent's rank-one part along the
+                rate direction (1: exact derivative; 0: secant matrix), as
+                :attr:`dolfinx_efg.forms.RigidPlasticForms.rank_one_weight`.
 
         Returns:
             (energy on these cells (N mm/s per mm, or N mm/s), residual (nc, 2k)
             or None, tangent (nc, 2k, 2k) or None, effective rate (nc, nq) 1/s).
         """
         m = self.m
-        if data.n_cells == 0:                  # a rank without cells of this kind
-            k2 = 2 * data.blocks.shape[1]
-            return (0.0, np.zeros((0, k2)) if need_vector or need_matrix else None,
-                    np.zeros((0, k2, k2)) if need_matrix else None, np.zeros(data.weight.shape))
-        ue = u_blocks[data.blocks].reshape(data.n_cells, -1)                 # (nc, 2k)
-        B = self.strain_matrix(data.phi, data.grad, data.radius)             # (nc, nq, ns, 2k)
-        e = np.einsum("cqsd,cd->cqs", B, ue)
+        nc, k = data.blocks.shape
+        if nc == 0:                            # a rank without cells of this kind
+            return (0.0, np.zeros((0, 2 * k)) if need_vector or need_matrix else None,
+                    np.zeros((0, 2 * k, 2 * k)) if need_matrix else None, np.zeros(data.weight.shape))
+        ue = u_blocks[data.blocks]                                           # (nc, k, 2)
+        e, hoop_phi = self._strain_rates(data, ue)
         rate2 = (2.0 / 3.0) * np.einsum("cqs,cqs->cq", e, e)
         s = rate2 + limiting_rate ** 2
         psi = hardening * s ** ((m + 1.0) / 2.0) / (m + 1.0)
-        B0 = self.strain_matrix(data.phi0, data.grad0, data.radius0)         # (nc, ns, 2k)
-        q0 = np.einsum("s,csd->cd", self.C, B0)                              # C^T B at the centre
-        div = np.einsum("cd,cd->c", q0, ue)
+        q0 = self._penalty_row(data)                                         # C^T B at the centre
+        div = np.einsum("cd,cd->c", q0, ue.reshape(nc, -1))
         energy = float(np.sum(psi * data.weight) + 0.5 * penalty * np.sum(div ** 2 * data.weight0))
         residual = tangent = None
         if need_vector or need_matrix:
             # d psi / d rate2 and d2 psi / d rate2^2.
             d1 = 0.5 * hardening * s ** ((m - 1.0) / 2.0)
-            Bte = np.einsum("cqsd,cqs->cqd", B, e)                           # B^T e
+            gx, gy = data.grad[..., 0], data.grad[..., 1]
+            shear = e[..., -1, None] / SQRT2
+            Bte = np.empty(gx.shape + (2,))                                  # B^T e, (nc, nq, k, 2)
+            Bte[..., 0] = gx * e[..., 0, None] + gy * shear
+            Bte[..., 1] = gy * e[..., 1, None] + gx * shear
+            if self.axisymmetric:
+                Bte[..., 0] += hoop_phi * e[..., 2, None]
+            Bte = Bte.reshape(nc, -1, 2 * k)
             coef1 = (4.0 / 3.0) * d1 * data.weight
             residual = np.einsum("cq,cqd->cd", coef1, Bte) + (penalty * div * data.weight0)[:, None] * q0
         if need_matrix:
             d2 = 0.25 * (m - 1.0) * hardening * s ** ((m - 3.0) / 2.0)
-            coef2 = (16.0 / 9.0) * d2 * data.weight
-            nc, nq, ns, nd = B.shape
-            scaled = (B * coef1[:, :, None, None]).reshape(nc, nq * ns, nd)
-            tangent = np.matmul(B.reshape(nc, nq * ns, nd).transpose(0, 2, 1), scaled)
-            tangent += np.matmul((Bte * coef2[:, :, None]).transpose(0, 2, 1), Bte)
+            coef2 = (16.0 / 9.0) * rank_one_weight * d2 * data.weight
+            tangent = self._plastic_tangent(data, hoop_phi, coef1)
+            if rank_one_weight != 0.0:
+                tangent += np.matmul(np.ascontiguousarray(Bte.transpose(0, 2, 1)), Bte * coef2[:, :, None])
             tangent += (penalty * data.weight0)[:, None, None] * q0[:, :, None] * q0[:, None, :]
         return energy, residual, tangent, np.sqrt(rate2)
+
+    def _plastic_tangent(self, data: ShapeData, hoop_phi, coef1):
+        """sum_q coef1 B^T B, (nc, 2k, 2k), from gradient products (no B).
+
+        With S_ij = sum_q coef1 g_i g_j^T (one batched product of the stacked
+        gradient columns), the 2 x 2 node blocks of B^T B are
+        ``[[Sxx + Syy/2 (+ Spp), Syx/2], [Sxy/2, Syy + Sxx/2]]`` for the rows
+        of eq. 25/27 (``Spp`` the hoop term phi phi / r^2): a third of the work
+        of forming B (n_strain x 2k per point) and multiplying it out.
+        """
+        nc, nq, k = data.phi.shape
+        columns = [data.grad[..., 0], data.grad[..., 1]] + ([hoop_phi] if self.axisymmetric else [])
+        H = np.concatenate(columns, axis=2)                                  # (nc, nq, 2k or 3k)
+        S = np.matmul(np.ascontiguousarray(H.transpose(0, 2, 1)), H * coef1[:, :, None])
+        Sxx, Sxy = S[:, :k, :k], S[:, :k, k:2 * k]
+        Syx, Syy = S[:, k:2 * k, :k], S[:, k:2 * k, k:2 * k]
+        T = np.empty((nc, k, 2, k, 2))
+        T[:, :, 0, :, 0] = Sxx + 0.5 * Syy
+        if self.axisymmetric:
+            T[:, :, 0, :, 0] += S[:, 2 * k:, 2 * k:]
+        T[:, :, 0, :, 1] = 0.5 * Syx
+        T[:, :, 1, :, 0] = 0.5 * Sxy
+        T[:, :, 1, :, 1] = Syy + 0.5 * Sxx
+        return T.reshape(nc, 2 * k, 2 * k)
+
+    def evaluate_chunks(self, data: ShapeData, u_blocks: np.ndarray, hardening: np.ndarray,
+                        limiting_rate: float, penalty: float, need_vector=True, need_matrix=True,
+                        rank_one_weight: float = 1.0):
+        """:meth:`evaluate` chunk by chunk of :meth:`ShapeData.chunks`.
+
+        EFG cells differ a lot in how many nodes reach them (about 10 to 70 on
+        distorted clouds), and the tangent costs k^2 per cell: padding every
+        cell to the largest k costs twice or more. Each chunk is padded only to
+        its own k.
+
+        Returns:
+            (energy, [(blocks, residual)], [(blocks, tangent)], effective rate
+            (nc, nq) in the cells' order); lists empty when not asked for.
+        """
+        energy, residuals, tangents = 0.0, [], []
+        rate = np.zeros(data.weight.shape)
+        for cells, chunk in data.chunks():
+            e, r, t, chunk_rate = self.evaluate(chunk, u_blocks, hardening[cells], limiting_rate, penalty,
+                                                need_vector, need_matrix, rank_one_weight)
+            energy += e
+            rate[cells] = chunk_rate
+            if need_vector:
+                residuals.append((chunk.blocks, r))
+            if need_matrix:
+                tangents.append((chunk.blocks, t))
+        return energy, residuals, tangents, rate
 
 
 def edge_rule():

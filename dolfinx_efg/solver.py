@@ -86,6 +86,7 @@ class SolverSettings:
     max_cutbacks: int = 6
     time_integration: str = "ab2"
     linear_solver: str = "auto"
+    tangent: str = "adaptive"
     contact_tolerance: float = 1e-4
 
     def __post_init__(self):
@@ -100,6 +101,9 @@ class SolverSettings:
             raise ValueError("max_iterations must be >= 1 and max_cutbacks >= 0")
         if self.time_integration not in ("ab2", "euler"):
             raise ValueError(f"time_integration must be 'ab2' or 'euler', got {self.time_integration!r}")
+        if self.tangent not in ("adaptive", "newton"):
+            raise ValueError(f"tangent must be 'adaptive' (secant after a damped step) or 'newton', "
+                             f"got {self.tangent!r}")
         if self.linear_solver not in ("auto", "petsc", "mumps"):
             raise ValueError(f"linear_solver must be 'auto', 'petsc' or 'mumps', got {self.linear_solver!r}")
 
@@ -174,6 +178,7 @@ class RigidPlasticSolver:
         self.alpha = self.settings.penalty * self.reference_stress / self.reference_rate
         self.limiting_rate = self.settings.limiting_rate_ratio * self.reference_rate
         self.kernel = RigidPlasticKernel(axisymmetric, material.rate_sensitivity)
+        self.rank_one_weight = 1.0   # of the Newton tangent; see newton()
         edges = discretization.boundary_edges[discretization.boundary_edge_owned]
         lengths = np.linalg.norm(x[edges[:, 1]] - x[edges[:, 0]], axis=1)
         total = self.comm.allreduce(np.array([lengths.sum(), lengths.size], float), op=MPI.SUM)
@@ -447,14 +452,13 @@ class RigidPlasticSolver:
         energy, residuals, tangents, rates = 0.0, [], [], []
         for part, hardening in zip(self.disc.parts, self.custom_hardening):
             data = part["data"]
-            e, r, t, rate = self.kernel.evaluate(data, u_blocks, hardening, self.limiting_rate, self.alpha,
-                                                 need_vector, need_matrix)
+            e, r, t, rate = self.kernel.evaluate_chunks(data, u_blocks, hardening, self.limiting_rate,
+                                                        self.alpha, need_vector, need_matrix,
+                                                        self.rank_one_weight)
             energy += e
             rates.append(rate)
-            if need_vector:
-                residuals.append((data.blocks, r))
-            if need_matrix:
-                tangents.append((data.blocks, t))
+            residuals += r
+            tangents += t
         if len(self.dead_blocks):
             # Inactive DOLFINx dofs of EFG-boundary vertices: the energy scale/2 |u|^2,
             # identity rows that keep them at zero (see discretization).
@@ -512,6 +516,7 @@ class RigidPlasticSolver:
         state, hardening and friction state. Returns (residual copy, matrix).
         """
         self.contact.prepare(self.disc.coordinates())
+        self._set_rank_one_weight(1.0)
         tangents = self._assemble_residual()
         residual = self.b.copy()
         self._assemble_matrix(tangents)
@@ -546,6 +551,7 @@ class RigidPlasticSolver:
         speed = np.linalg.norm(self.reference_die.velocity)
         self.contact.prepare(self.disc.coordinates())
         correction = np.inf
+        self._set_rank_one_weight(1.0)
         for iteration in range(1, s.max_iterations + 1):
             tangents = self._assemble_residual()
             residual_norm = self.b.norm()
@@ -574,12 +580,27 @@ class RigidPlasticSolver:
                 raise _StepFailed(f"linear solve failed (PETSc reason {reason}): singular tangent; "
                                   "is the billet held by dies or symmetry planes?")
             step = self._line_search()
+            # After a damped step take the secant matrix (theta = 0) for the next
+            # direction: for nearly rate-independent material the exact tangent is
+            # almost singular along the rate direction of plastic cells (eigenvalue
+            # ~ (rate_0 / rate)^2), so far from the solution its steps are huge and
+            # the line search cuts them to 1/8-1/32 for many iterations. The secant
+            # matrix is well conditioned and its steps are accepted; exact Newton
+            # returns with the first full step, so the end is still quadratic.
+            if s.tangent == "adaptive":
+                self._set_rank_one_weight(1.0 if step == 1.0 else 0.0)
             correction = step * self.du.norm(PETSc.NormType.NORM_INFINITY)
             if not np.isfinite(correction):
                 raise _StepFailed("non-finite velocity correction")
             self.contact.update_multipliers(self._u_contact())
         raise _StepFailed(f"no convergence in {s.max_iterations} iterations "
                           f"(residual {residual_norm:.3e}, correction {correction:.3e} mm/s)")
+
+    def _set_rank_one_weight(self, theta):
+        """Weight of the tangent's rank-one part in the FE forms and the kernels (1: exact)."""
+        self.rank_one_weight = theta
+        if self.forms is not None:
+            self.forms.rank_one_weight.value = theta
 
     def _line_search(self):
         """Backtracking on the energy-rate functional; applies s * du to u, returns s.

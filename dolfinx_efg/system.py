@@ -21,6 +21,8 @@ calls of the package live in this module and in :mod:`dolfinx_efg.fe_mesh`.
 """
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import scipy.sparse
 from mpi4py import MPI
@@ -32,6 +34,59 @@ import dolfinx.cpp as _cpp
 __all__ = ["CoupledSystem"]
 
 BS = 2  # velocity components per node
+#: Element-matrix node pairs from which pre-summing beats one MatSetValues per element.
+_SUMMED_INSERTION_MIN_PAIRS = 4096
+
+
+class _SummedInsertion:
+    """Adds many dense element matrices on fixed block lists as one summed CSR.
+
+    Set-up (once per block list): one sort of the (element, a, b) node-pair
+    keys gives the distinct pairs and a 0/1 scatter matrix from element
+    entries to pairs; the pairs are laid out as CSR rows ``2 a + i`` with
+    columns ``2 b + j`` (local dof indices) for ``MatSetValuesLocal``-IJV.
+
+    Args:
+        blocks: (n, k) combined local block indices of the elements.
+    """
+
+    def __init__(self, blocks: np.ndarray):
+        n, k = blocks.shape
+        b = blocks.astype(np.int64)
+        n_blocks = int(b.max()) + 1
+        keys = (b[:, :, None] * n_blocks + b[:, None, :]).ravel()
+        order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[order]
+        first = np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
+        pairs = sorted_keys[first]
+        n_pairs = pairs.size
+        self.scatter = scipy.sparse.csr_matrix(
+            (np.ones(keys.size), order, np.append(first, keys.size)), shape=(n_pairs, keys.size))
+        self.shape = (n, k)
+        row_block, col_block = pairs // n_blocks, pairs % n_blocks
+        rows, row_start, row_count = np.unique(row_block, return_index=True, return_counts=True)
+        row_of_pair = np.repeat(np.arange(rows.size), row_count)
+        slot = np.arange(n_pairs) - row_start[row_of_pair]
+        i = np.arange(BS)[None, :, None]
+        j = np.arange(BS)[None, None, :]
+        # Position of pair p, component (i, j) in the CSR value array.
+        self.position = (BS * BS * row_start[row_of_pair][:, None, None] + i * BS * row_count[row_of_pair][:, None, None]
+                         + BS * slot[:, None, None] + j).ravel()
+        columns = np.empty(BS * BS * n_pairs, dtype=PETSc.IntType)
+        columns[self.position] = np.broadcast_to(BS * col_block[:, None, None] + j, (n_pairs, BS, BS)).ravel()
+        self.columns = columns
+        self.row_map = (BS * rows[:, None] + np.arange(BS)).ravel().astype(PETSc.IntType)
+        self.row_pointer = np.concatenate([[0], np.cumsum(np.repeat(BS * row_count, BS))]).astype(PETSc.IntType)
+
+    def add(self, A: PETSc.Mat, values: np.ndarray):
+        """Add ``values`` (n, 2k, 2k), component-fastest, into ``A`` (ADD_VALUES)."""
+        n, k = self.shape
+        per_pair = values.reshape(n, k, BS, k, BS).transpose(0, 1, 3, 2, 4).reshape(n * k * k, BS * BS)
+        summed = self.scatter @ per_pair                                   # (n_pairs, 4)
+        csr_values = np.empty(summed.size, dtype=PETSc.ScalarType)
+        csr_values[self.position] = summed.ravel()
+        A.setValuesLocalIJV(self.row_pointer, self.columns, csr_values, addv=PETSc.InsertMode.ADD_VALUES,
+                            rowmap=self.row_map)
 
 
 class CoupledSystem:
@@ -285,12 +340,39 @@ class CoupledSystem:
         return (BS * blocks[:, :, None] + np.arange(BS, dtype=PETSc.IntType)).reshape(len(blocks), -1)
 
     def add_matrix_entries(self, A, blocks, values):
-        """Add dense element matrices ``values`` (n, 2k, 2k) on ``blocks`` (n, k)."""
+        """Add dense element matrices ``values`` (n, 2k, 2k) on ``blocks`` (n, k).
+
+        Block lists seen a second time (shape data live for a whole step, many
+        Newton iterations) get a :class:`_SummedInsertion`: the element
+        matrices are summed per node pair in NumPy first and PETSc receives
+        each nonzero once. EFG cells share most node pairs with their
+        neighbours (k ~ 10-70 nodes per cell), so this sends PETSc ~50 times
+        fewer values than one ``MatSetValues`` per element.
+        """
         if len(blocks) == 0:
+            return
+        plan = self._summed_insertion(blocks)
+        if plan is not None:
+            plan.add(A, values)
             return
         dofs = self.block_dofs(blocks)
         A.setValuesLocalRCV(dofs, dofs, np.ascontiguousarray(values, dtype=PETSc.ScalarType).reshape(len(dofs), -1),
                             addv=PETSc.InsertMode.ADD_VALUES)
+
+    def _summed_insertion(self, blocks):
+        """The cached :class:`_SummedInsertion` of ``blocks`` (by identity), or None."""
+        if blocks.shape[0] * blocks.shape[1] ** 2 < _SUMMED_INSERTION_MIN_PAIRS:
+            return None
+        cache = self.__dict__.setdefault("_insertions", {})
+        entry = cache.get(id(blocks))
+        if entry is None or entry[0]() is not blocks:
+            for key in [key for key, (ref, _) in cache.items() if ref() is None]:
+                del cache[key]
+            cache[id(blocks)] = (weakref.ref(blocks), None)
+            return None
+        if entry[1] is None:
+            cache[id(blocks)] = entry = (entry[0], _SummedInsertion(blocks))
+        return entry[1]
 
     def assemble_vector(self, b: PETSc.Vec, forms, extra=()):
         """Zero ``b``, add DOLFINx linear forms (FE block) and ``extra``, assemble.

@@ -292,6 +292,79 @@ def test_kernel_is_unchanged_by_padding_and_block_order():
     np.testing.assert_array_equal(k2[:, 8:, :], 0.0)
 
 
+@GEOMETRIES
+def test_secant_tangent_matches_forms(axisymmetric, m):
+    # rank_one_weight = 0 (the secant matrix the solver takes after a damped step) in the
+    # kernel and in the UFL jacobian agree, and it differs from the exact tangent.
+    fe, forms, data, hardening, u = case(axisymmetric, m, self_comm=True)
+    kernel = RigidPlasticKernel(axisymmetric, m)
+    n = 2 * fe.n_owned
+    dofs = element_dofs(data.blocks)
+    indices = np.arange(n, dtype=PETSc.IntType)
+    matrices = {}
+    for theta in (0.0, 1.0):
+        _, _, tangent, _ = evaluate(kernel, data, hardening, u, rank_one_weight=theta)
+        K = np.zeros((n, n))
+        np.add.at(K, (dofs[:, :, None], dofs[:, None, :]), tangent)
+        forms.rank_one_weight.value = theta
+        expected = np.zeros((n, n))
+        for form in forms.jacobian:
+            A = dolfinx.fem.petsc.assemble_matrix(form)
+            A.assemble()
+            expected += A.getValues(indices, indices)
+            A.destroy()
+        assert relative(K, expected) < TOLERANCE
+        matrices[theta] = K
+    forms.rank_one_weight.value = 1.0
+    assert relative(matrices[0.0], matrices[1.0]) > 1e-3
+    # The secant matrix is positive definite on the penalised space (no rank-one cancellation).
+    assert np.linalg.eigvalsh(matrices[0.0]).min() > -1e-10 * np.abs(matrices[0.0]).max()
+
+
+def test_chunked_evaluation_equals_padded_evaluation():
+    # Cells padded to very different widths: chunk by chunk (each to its own k) gives the same
+    # energy, rate and assembled residual/tangent as the single padded evaluation.
+    fe, forms, data, hardening, u = case(True, 0.3, self_comm=True)
+    kernel = RigidPlasticKernel(True, 0.3)
+    nc = data.n_cells
+    rng = np.random.default_rng(3)
+    extra = rng.integers(0, 6, nc)                       # padding columns per cell: 0..5
+    width = 4 + extra.max()
+    blocks = np.repeat(data.blocks[:, :1], width, axis=1)
+    order = np.array([1, 3, 0, 2])
+    slot = np.zeros((nc, 4), int)
+    for c in range(nc):                                  # real columns at random places
+        slot[c] = np.sort(rng.choice(4 + extra[c], 4, replace=False))
+    rows = np.arange(nc)[:, None]
+    blocks[rows, slot] = data.blocks[:, order]
+    phi = np.zeros((nc, 4, width)); grad = np.zeros((nc, 4, width, 2))
+    phi[rows[:, :, None].repeat(4, 1), np.arange(4)[None, :, None], slot[:, None, :]] = data.phi[:, :, order]
+    grad[rows[:, :, None].repeat(4, 1), np.arange(4)[None, :, None], slot[:, None, :]] = data.grad[:, :, order]
+    phi0 = np.zeros((nc, width)); grad0 = np.zeros((nc, width, 2))
+    phi0[rows, slot] = data.phi0[:, order]
+    grad0[rows, slot] = data.grad0[:, order]
+    padded = ShapeData(blocks=blocks, phi=phi, grad=grad, weight=data.weight, radius=data.radius,
+                       phi0=phi0, grad0=grad0, weight0=data.weight0, radius0=data.radius0)
+    assert len(padded.chunks()) >= 1 and padded.chunks() is padded.chunks()
+    assert max(chunk.blocks.shape[1] for _, chunk in padded.chunks()) == 4
+    e1, r1, k1, rate1 = evaluate(kernel, padded, hardening, u)
+    e2, r2, k2, rate2 = kernel.evaluate_chunks(padded, u, hardening, LIMITING_RATE, PENALTY)
+    assert e2 == pytest.approx(e1, rel=1e-13)
+    np.testing.assert_allclose(rate2, rate1, rtol=1e-13)
+    n = 2 * fe.n_local
+    R1, R2, K1, K2 = np.zeros(n), np.zeros(n), np.zeros((n, n)), np.zeros((n, n))
+    np.add.at(R1, element_dofs(padded.blocks), r1)
+    d1 = element_dofs(padded.blocks)
+    np.add.at(K1, (d1[:, :, None], d1[:, None, :]), k1)
+    for b, values in r2:
+        np.add.at(R2, element_dofs(b), values)
+    for b, values in k2:
+        d = element_dofs(b)
+        np.add.at(K2, (d[:, :, None], d[:, None, :]), values)
+    np.testing.assert_allclose(R2, R1, atol=1e-13 * np.abs(R1).max())
+    np.testing.assert_allclose(K2, K1, atol=1e-13 * np.abs(K1).max())
+
+
 # ---------------------------------------------------------------- padding
 def random_rows(rng, n_cells, ppc, n_blocks, columns):
     """CSR shape rows of the given per-cell column sets (random values, random per-row sparsity)."""

@@ -230,3 +230,23 @@ def test_demo_outputs(tmp_path_factory):
         assert key in written
     assert written["n_fe_cells"] == 360 and written["ranks"] == MPI.COMM_WORLD.size
     assert os.path.getsize(os.path.join(out, "load_stroke.png")) > 1000
+
+
+def test_secant_after_damped_steps_same_solution_fewer_iterations():
+    # SolverSettings(tangent="adaptive") (default) takes the secant matrix after a damped
+    # Newton step; the converged loads are those of exact Newton, with fewer iterations
+    # on the friction billet (measured 79 against 90 in these 10 steps).
+    runs = {}
+    for tangent in ("newton", "adaptive"):
+        billet = de.plane_strain_billet(20)
+        dies = [de.flat_die("top", 40.0, "down", (0.0, -1.0), 0.3), de.flat_die("bottom", 0.0, "up", friction=0.3)]
+        solver = de.RigidPlasticSolver(de.FEMesh(billet.mesh), de.PowerLaw(68.9, 0.1), dies,
+                                       [de.SymmetryPlane("centre", (20.0, 0.0), (1.0, 0.0))],
+                                       settings=de.SolverSettings(tangent=tangent))
+        for _ in range(10):
+            solver.advance(0.4)
+        runs[tangent] = solver.total_iterations, np.array([r.load for r in solver.history])
+    np.testing.assert_allclose(runs["adaptive"][1], runs["newton"][1], rtol=1e-7)   # Newton tolerance
+    assert runs["adaptive"][0] < runs["newton"][0]
+    with pytest.raises(ValueError, match="tangent"):
+        de.SolverSettings(tangent="secant")

@@ -150,3 +150,36 @@ def test_undeclared_coupling_is_an_allocation_error():
         system.add_matrix_entries(A, couplings, spring_matrices(len(couplings)))
         A.assemble()
     assert error.value.ierr == 63
+
+
+def test_summed_insertion_equals_one_set_values_per_element():
+    # Many overlapping element matrices on FE blocks (as EFG cells overlap): the second
+    # assembly with the same block array goes through the pre-summed CSR path; both
+    # assemblies give the same matrix as adding every element by hand.
+    comm = MPI.COMM_WORLD
+    mesh, V, a, system, couplings, x = build(comm)
+    rng = np.random.default_rng(5 + comm.rank)
+    # Element block lists: a cell's vertices and those of three other cells: k = 16 with repeats.
+    n_cells = mesh.topology.index_map(2).size_local
+    dofmap = V.dofmap.list.array.reshape(-1, 4)[:n_cells]
+    blocks = np.concatenate([np.roll(dofmap, s, axis=0) for s in range(4)], axis=1).astype(np.int32)
+    system = CoupledSystem(V)
+    system.add_couplings(blocks)
+    system.finalize(a)
+    assert blocks.shape[0] * blocks.shape[1] ** 2 >= 4096    # large enough for the summed path
+    values = rng.uniform(-1.0, 1.0, (len(blocks), 32, 32))
+    A = system.create_matrix()
+    results = []
+    for _ in range(2):
+        system.assemble_matrix(A, [], [(blocks, values)])
+        results.append(gather_dense(A, comm))
+    assert system._summed_insertion(blocks) is not None     # the second pass used the cached plan
+    # Reference: dense sum of all element matrices in combined global numbering.
+    dofs = system.lgmap.getIndices()[CoupledSystem.block_dofs(blocks)]
+    n = A.getSize()[0]
+    local = np.zeros((n, n))
+    np.add.at(local, (dofs[:, :, None], dofs[:, None, :]), values)
+    expected = comm.allreduce(local, op=MPI.SUM)
+    for dense in results:
+        assert np.max(np.abs(dense - expected)) <= 1e-13 * np.max(np.abs(expected))
+    assert np.count_nonzero(expected) > 0
