@@ -1,5 +1,5 @@
 # dolfinx_efg: two commands do all the set-up on a fresh Debian 12 machine (as root).
-#   make demo   install what is missing, run the main demo, results under results/
+#   make demo   install what is missing, run the adaptive forging scene, results under results/forging
 #   make test   install what is missing, run pytest serially and under mpirun -n 2
 VENV    := .venv
 PYTHON  := $(VENV)/bin/python
@@ -16,8 +16,7 @@ setup:
 		&& touch $(VENV)/.editable; }
 
 demo: setup
-	@$(PYTHON) demos/demo_upsetting.py --geometry plane-strain --friction 0.3 --reduction 0.5 \
-		--method fe --out results/upsetting
+	@$(PYTHON) demos/demo_forging.py --method adaptive --out results/forging
 
 test: setup test-serial test-mpi
 

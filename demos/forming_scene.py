@@ -94,7 +94,8 @@ def run_scene(name, args, solver, snapshots, extra_summary=None, after_step=None
     progress = None
     if comm.rank == 0 and not args.quiet:
         from tqdm import tqdm
-        progress = tqdm(total=args.stroke, unit="mm", desc=name, leave=False, file=sys.stderr)
+        progress = tqdm(total=args.stroke, desc=name, leave=False, file=sys.stderr,
+                        bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} mm [{elapsed}<{remaining}{postfix}]")
     stopped_by = None
     solver.check_die_reaches(solver.reference_die, args.stroke)
     for target in targets:
@@ -105,7 +106,7 @@ def run_scene(name, args, solver, snapshots, extra_summary=None, after_step=None
                 stopped_by = f"Newton failure: {error}"
                 break
             if progress is not None:
-                progress.update(record.dt * speed)
+                progress.update(solver.stroke() - progress.n)
                 progress.set_postfix(stroke=f"{solver.stroke():.2f}", newton=record.iterations)
             if monitor is not None:
                 event = monitor.check()
