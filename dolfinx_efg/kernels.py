@@ -274,7 +274,7 @@ class RigidPlasticKernel:
 
     def evaluate(self, data: ShapeData, u_blocks: np.ndarray, hardening: np.ndarray,
                  limiting_rate: float, penalty: float, need_vector=True, need_matrix=True,
-                 rank_one_weight: float = 1.0):
+                 rank_one_weight: float = 1.0, stabilization: float = 0.0):
         """Integrate the functional over the cells of ``data``.
 
         Args:
@@ -287,6 +287,9 @@ class RigidPlasticKernel:
             rank_one_weight: theta of the tangent's rank-one part along the
                 rate direction (1: exact derivative; 0: secant matrix), as
                 :attr:`dolfinx_efg.forms.RigidPlasticForms.rank_one_weight`.
+            stabilization: beta (MPa s) of the strain-rate-gradient term
+                ``beta/2 sum_q w_q |e_q - e_mean|^2`` per cell (see
+                :meth:`_stabilization`); 0: none.
 
         Returns:
             (energy on these cells (N mm/s per mm, or N mm/s), residual (nc, 2k)
@@ -309,27 +312,77 @@ class RigidPlasticKernel:
         if need_vector or need_matrix:
             # d psi / d rate2 and d2 psi / d rate2^2.
             d1 = 0.5 * hardening * s ** ((m - 1.0) / 2.0)
-            gx, gy = data.grad[..., 0], data.grad[..., 1]
-            shear = e[..., -1, None] / SQRT2
-            Bte = np.empty(gx.shape + (2,))                                  # B^T e, (nc, nq, k, 2)
-            Bte[..., 0] = gx * e[..., 0, None] + gy * shear
-            Bte[..., 1] = gy * e[..., 1, None] + gx * shear
-            if self.axisymmetric:
-                Bte[..., 0] += hoop_phi * e[..., 2, None]
-            Bte = Bte.reshape(nc, -1, 2 * k)
+            Bte = self._transposed_product(data.grad, hoop_phi, e)           # B^T e, (nc, nq, 2k)
             coef1 = (4.0 / 3.0) * d1 * data.weight
             residual = np.einsum("cq,cqd->cd", coef1, Bte) + (penalty * div * data.weight0)[:, None] * q0
         if need_matrix:
             d2 = 0.25 * (m - 1.0) * hardening * s ** ((m - 3.0) / 2.0)
             coef2 = (16.0 / 9.0) * rank_one_weight * d2 * data.weight
-            tangent = self._plastic_tangent(data, hoop_phi, coef1)
+            tangent = self._gradient_products(data.grad, hoop_phi, coef1)
             if rank_one_weight != 0.0:
                 tangent += np.matmul(np.ascontiguousarray(Bte.transpose(0, 2, 1)), Bte * coef2[:, :, None])
             tangent += (penalty * data.weight0)[:, None, None] * q0[:, :, None] * q0[:, None, :]
+        if stabilization:
+            e_s, r_s, t_s = self._stabilization(data, hoop_phi, e, stabilization, need_vector or need_matrix,
+                                                need_matrix)
+            energy += e_s
+            if r_s is not None:
+                residual += r_s
+            if t_s is not None:
+                tangent += t_s
         return energy, residual, tangent, np.sqrt(rate2)
 
-    def _plastic_tangent(self, data: ShapeData, hoop_phi, coef1):
-        """sum_q coef1 B^T B, (nc, 2k, 2k), from gradient products (no B).
+    def _stabilization(self, data: ShapeData, hoop_phi, e, beta, need_vector, need_matrix):
+        """Strain-rate-gradient stabilisation ``beta/2 sum_c sum_q w_q |e_q - e_c|^2``.
+
+        ``e_c`` is the cell's weighted mean strain rate. The term is zero for
+        every field of constant strain rate (linear velocity; in axisymmetry
+        with ``u_r`` proportional to r), so the patch test and homogeneous
+        compression are untouched, and quadratic, so it adds
+        ``beta sum_q w (B_q - B_c)^T (B_q - B_c)`` to the tangent. Why: the
+        rigid-plastic power is homogeneous of degree one in the rate, so along
+        fields that change the rate's distribution but not its power (shear
+        mechanisms f(x + y) of frictionless compression) the functional is
+        convex only through the limiting rate, ~ (rate_0 / rate)^2 = 1e-4;
+        MLS spaces contain smooth such fields (bilinear FE ones do not), and
+        without this term they grow from round-off step after step.
+        Measured (full EFG, paper billet, frictionless, 0.4 mm steps): the
+        non-linear part of the velocity grows x1000 per step without it,
+        x300 / x40 / x3 with ``beta`` = 1e-2 / 1e-1 / 1 times the flow stress
+        over the mean rate (``SolverSettings.efg_stabilization``), starting at
+        the die/free-side corners: it slows the drift but does not remove
+        it, so it is off by default (0).
+
+        Returns:
+            (energy, residual (nc, 2k) or None, tangent (nc, 2k, 2k) or None).
+        """
+        w = data.weight
+        mean = lambda a: np.einsum("cq,cq...->c...", w, a) / w.sum(axis=1).reshape((-1,) + (1,) * (a.ndim - 2))
+        e_dev = e - mean(e)[:, None]
+        energy = 0.5 * beta * float(np.einsum("cq,cqs,cqs->", w, e_dev, e_dev))
+        residual = tangent = None
+        if need_vector or need_matrix:
+            grad_dev = data.grad - mean(data.grad)[:, None]
+            hoop_dev = hoop_phi - mean(hoop_phi)[:, None] if self.axisymmetric else None
+            residual = np.einsum("cq,cqd->cd", beta * w, self._transposed_product(grad_dev, hoop_dev, e_dev))
+            if need_matrix:
+                tangent = self._gradient_products(grad_dev, hoop_dev, beta * w)
+        return energy, residual, tangent
+
+    def _transposed_product(self, grad, hoop_phi, e):
+        """B^T e at every point, (nc, nq, 2k) component-fastest, from gradients (no B)."""
+        nc, nq, k, _ = grad.shape
+        gx, gy = grad[..., 0], grad[..., 1]
+        shear = e[..., -1, None] / SQRT2
+        Bte = np.empty(gx.shape + (2,))
+        Bte[..., 0] = gx * e[..., 0, None] + gy * shear
+        Bte[..., 1] = gy * e[..., 1, None] + gx * shear
+        if self.axisymmetric:
+            Bte[..., 0] += hoop_phi * e[..., 2, None]
+        return Bte.reshape(nc, nq, 2 * k)
+
+    def _gradient_products(self, grad, hoop_phi, coef):
+        """sum_q coef B^T B, (nc, 2k, 2k), from gradient products (no B).
 
         With S_ij = sum_q coef1 g_i g_j^T (one batched product of the stacked
         gradient columns), the 2 x 2 node blocks of B^T B are
@@ -337,10 +390,10 @@ class RigidPlasticKernel:
         of eq. 25/27 (``Spp`` the hoop term phi phi / r^2): a third of the work
         of forming B (n_strain x 2k per point) and multiplying it out.
         """
-        nc, nq, k = data.phi.shape
-        columns = [data.grad[..., 0], data.grad[..., 1]] + ([hoop_phi] if self.axisymmetric else [])
+        nc, nq, k, _ = grad.shape
+        columns = [grad[..., 0], grad[..., 1]] + ([hoop_phi] if self.axisymmetric else [])
         H = np.concatenate(columns, axis=2)                                  # (nc, nq, 2k or 3k)
-        S = np.matmul(np.ascontiguousarray(H.transpose(0, 2, 1)), H * coef1[:, :, None])
+        S = np.matmul(np.ascontiguousarray(H.transpose(0, 2, 1)), H * coef[:, :, None])
         Sxx, Sxy = S[:, :k, :k], S[:, :k, k:2 * k]
         Syx, Syy = S[:, k:2 * k, :k], S[:, k:2 * k, k:2 * k]
         T = np.empty((nc, k, 2, k, 2))
@@ -354,7 +407,7 @@ class RigidPlasticKernel:
 
     def evaluate_chunks(self, data: ShapeData, u_blocks: np.ndarray, hardening: np.ndarray,
                         limiting_rate: float, penalty: float, need_vector=True, need_matrix=True,
-                        rank_one_weight: float = 1.0):
+                        rank_one_weight: float = 1.0, stabilization: float = 0.0):
         """:meth:`evaluate` chunk by chunk of :meth:`ShapeData.chunks`.
 
         EFG cells differ a lot in how many nodes reach them (about 10 to 70 on
@@ -370,7 +423,7 @@ class RigidPlasticKernel:
         rate = np.zeros(data.weight.shape)
         for cells, chunk in data.chunks():
             e, r, t, chunk_rate = self.evaluate(chunk, u_blocks, hardening[cells], limiting_rate, penalty,
-                                                need_vector, need_matrix, rank_one_weight)
+                                                need_vector, need_matrix, rank_one_weight, stabilization)
             energy += e
             rate[cells] = chunk_rate
             if need_vector:

@@ -87,6 +87,7 @@ class SolverSettings:
     time_integration: str = "ab2"
     linear_solver: str = "auto"
     tangent: str = "adaptive"
+    efg_stabilization: float = 0.0
     contact_tolerance: float = 1e-4
 
     def __post_init__(self):
@@ -97,6 +98,8 @@ class SolverSettings:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0.0:
                 raise ValueError(f"solver setting {name} must be a finite number > 0, got {value!r}")
+        if not (np.isfinite(self.efg_stabilization) and self.efg_stabilization >= 0.0):
+            raise ValueError(f"efg_stabilization must be a finite number >= 0, got {self.efg_stabilization!r}")
         if self.max_iterations < 1 or self.max_cutbacks < 0:
             raise ValueError("max_iterations must be >= 1 and max_cutbacks >= 0")
         if self.time_integration not in ("ab2", "euler"):
@@ -179,6 +182,8 @@ class RigidPlasticSolver:
         self.limiting_rate = self.settings.limiting_rate_ratio * self.reference_rate
         self.kernel = RigidPlasticKernel(axisymmetric, material.rate_sensitivity)
         self.rank_one_weight = 1.0   # of the Newton tangent; see newton()
+        #: beta (MPa s) of the kernels' strain-rate-gradient stabilisation of meshless cells.
+        self.efg_stabilization = self.settings.efg_stabilization * self.reference_stress / self.reference_rate
         edges = discretization.boundary_edges[discretization.boundary_edge_owned]
         lengths = np.linalg.norm(x[edges[:, 1]] - x[edges[:, 0]], axis=1)
         total = self.comm.allreduce(np.array([lengths.sum(), lengths.size], float), op=MPI.SUM)
@@ -454,7 +459,7 @@ class RigidPlasticSolver:
             data = part["data"]
             e, r, t, rate = self.kernel.evaluate_chunks(data, u_blocks, hardening, self.limiting_rate,
                                                         self.alpha, need_vector, need_matrix,
-                                                        self.rank_one_weight)
+                                                        self.rank_one_weight, self.efg_stabilization)
             energy += e
             rates.append(rate)
             residuals += r

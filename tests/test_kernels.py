@@ -416,3 +416,34 @@ def test_pad_shape_rows_rejects_bad_input():
         pad_shape_rows(phi, phi, phi, 2, 3)
     with pytest.raises(ValueError, match="shape rows"):
         pad_shape_rows(phi, phi, phi, 3, 3)
+
+
+@pytest.mark.parametrize("axisymmetric", [False, True])
+def test_stabilization_vanishes_on_linear_fields_and_is_consistent(axisymmetric):
+    # The strain-rate-gradient term: zero energy/residual for a linear velocity field (patch
+    # test untouched), exact derivatives otherwise (finite differences), symmetric tangent.
+    fe, forms, data, hardening, u = case(axisymmetric, 0.0)
+    kernel = RigidPlasticKernel(axisymmetric, 0.0)
+    beta = 50.0
+    x = fe.coordinates()
+    # Constant strain rate (in axisymmetry u_r must be proportional to r: hoop rate u_r / r).
+    u_r = 0.02 * x[:, 0] + (0.0 if axisymmetric else 0.3 - 0.01 * x[:, 1])
+    linear = np.stack([u_r, -0.2 + 0.015 * x[:, 0] - 0.03 * x[:, 1]], axis=1)
+    plain = evaluate(kernel, data, hardening, linear)
+    stabilised = evaluate(kernel, data, hardening, linear, stabilization=beta)
+    assert stabilised[0] == pytest.approx(plain[0], rel=1e-13)
+    np.testing.assert_allclose(stabilised[1], plain[1], atol=1e-11 * np.abs(plain[1]).max())
+    assert relative(stabilised[2], plain[2]) > 1e-3        # the tangent does change
+    direction = np.random.default_rng(30 + fe.comm.rank).uniform(-1.0, 1.0, u.shape)
+    d_e = direction[data.blocks].reshape(data.n_cells, -1)
+    energy, residual, tangent, _ = evaluate(kernel, data, hardening, u, stabilization=beta)
+    assert energy > evaluate(kernel, data, hardening, u, need_vector=False, need_matrix=False)[0]
+    h = 1e-5
+    plus, minus = (evaluate(kernel, data, hardening, u + s * h * direction, need_vector=False,
+                            need_matrix=False, stabilization=beta)[0] for s in (1.0, -1.0))
+    assert (plus - minus) / (2 * h) == pytest.approx(np.sum(residual * d_e), rel=1e-6)
+    h = 1e-6
+    r_plus, r_minus = (evaluate(kernel, data, hardening, u + s * h * direction, need_matrix=False,
+                                stabilization=beta)[1] for s in (1.0, -1.0))
+    assert relative((r_plus - r_minus) / (2 * h), np.einsum("cij,cj->ci", tangent, d_e)) < 1e-6
+    np.testing.assert_allclose(tangent, tangent.transpose(0, 2, 1), atol=1e-12 * np.abs(tangent).max())
