@@ -172,11 +172,12 @@ def main(argv=None):
     progress = None
     if comm.rank == 0 and not args.quiet:
         from tqdm import tqdm
-        progress = tqdm(total=stroke, unit="mm", desc="upsetting", leave=False, file=sys.stderr)
+        progress = tqdm(total=stroke, desc="upsetting", leave=False, file=sys.stderr,
+                        bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} mm [{elapsed}<{remaining}{postfix}]")
 
     def report(record):
         if progress is not None:
-            progress.update(record.dt * np.linalg.norm(solver.reference_die.velocity))
+            progress.update(solver.stroke() - progress.n)
             progress.set_postfix(load=f"{record.load:.4g}", newton=record.iterations)
 
     solver.run(stroke, args.step * billet.height, callback=report)
@@ -193,9 +194,14 @@ def main(argv=None):
     write_load_stroke(f"{out}/load_stroke.csv", strokes, loads, comm)
     width = 40.0 if args.geometry == "plane-strain" else billet.width
     reference = None
+    max_load_error = None
     if args.friction == 0.0:
-        reference = (strokes, exact_frictionless_load(args.geometry, material, width, billet.height,
-                                                      strokes), "exact (homogeneous)")
+        exact = exact_frictionless_load(args.geometry, material, width, billet.height, strokes)
+        reference = (strokes, exact, "exact (homogeneous)")
+        # Relative load error against the exact formula from 5 % reduction on.
+        window = strokes >= 0.05 * billet.height - 1e-9
+        if np.any(window):
+            max_load_error = float(np.max(np.abs(loads[window] / exact[window] - 1.0)))
     plot_load_stroke(f"{out}/load_stroke.png", strokes, loads, f"{args.method}, m = {args.friction}",
                      unit, reference, comm)
     volume_final = solver.volume()
@@ -211,11 +217,12 @@ def main(argv=None):
         "n_fe_cells": n_cells, "n_efg_nodes": disc.n_efg, "n_interface_cells": n_interface, "ranks": comm.size, "load_unit": unit,
         "final_stroke_mm": solver.stroke(), "final_load": float(loads[-1]),
         "contact_nodes": dict(zip((d.name for d in solver.contact.dies), solver.history[-1].contact_nodes)),
+        "max_load_error": max_load_error,
     }
     write_summary(f"{out}/summary.json", summary, comm)
     if comm.rank == 0 and not args.quiet:
         print(json.dumps({k: summary[k] for k in ("steps", "newton_iterations", "wall_time_s",
-                                                  "volume_change", "final_load")}))
+                                                  "volume_change", "final_load", "max_load_error")}))
     return summary, strokes, loads
 
 

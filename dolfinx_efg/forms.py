@@ -62,8 +62,13 @@ class RigidPlasticForms:
         q_element = ufl.FiniteElement("Quadrature", mesh.ufl_cell(), PLASTIC_QUADRATURE_DEGREE,
                                       quad_scheme="default")
         self.Q = dolfinx.fem.FunctionSpace(mesh, q_element)
-        #: Hardening factor h(eps) of sigma = h rate^m at each quadrature point (MPa s^m).
+        #: Coefficient ``a = h(eps_n) - b rate_prev`` of the flow stress at each
+        #: quadrature point (MPa s^m); with b = 0 the hardening factor h(eps) of
+        #: sigma = h rate^m.
         self.hardening = dolfinx.fem.Function(self.Q, name="hardening")
+        #: Implicit-hardening slope ``b = dt dh/deps`` (secant over the step; MPa s^(m+1)):
+        #: the flow stress is ``(a + b rate) rate^m = (h_n + b (rate - rate_prev)) rate^m``.
+        self.hardening_slope = dolfinx.fem.Function(self.Q, name="hardening_slope")
         self.limiting_rate = dolfinx.fem.Constant(mesh, 1.0)
         self.penalty = dolfinx.fem.Constant(mesh, 1.0)
         m = float(rate_sensitivity)
@@ -74,8 +79,9 @@ class RigidPlasticForms:
         # Regularised effective rate sqrt(rate^2 + rate0^2): linear (viscous) response
         # below the limiting rate, strictly convex functional everywhere.
         regularised2 = rate2 + rate0 ** 2
-        h = self.hardening
-        psi = h * regularised2 ** ((m + 1.0) / 2.0) / (m + 1.0)
+        h, b = self.hardening, self.hardening_slope
+        # d psi / d rate = (h + b rate) rate^m with rate = sqrt(regularised2).
+        psi = h * regularised2 ** ((m + 1.0) / 2.0) / (m + 1.0) + b * regularised2 ** ((m + 2.0) / 2.0) / (m + 2.0)
         dx_plastic = ufl.dx(metadata={"quadrature_degree": PLASTIC_QUADRATURE_DEGREE})
         dx_reduced = ufl.dx(metadata={"quadrature_degree": 1})
         if cell_tags is not None:
@@ -99,8 +105,11 @@ class RigidPlasticForms:
         #: Weight theta of the rank-one part of the tangent (1: exact Newton).
         self.rank_one_weight = dolfinx.fem.Constant(mesh, 1.0)
         rate2_v, rate2_du = ufl.derivative(rate2, u, v), ufl.derivative(rate2, u, du)
-        secant = 0.5 * h * regularised2 ** ((m - 1.0) / 2.0) * ufl.derivative(rate2_v, u, du)
-        rank_one = 0.25 * (m - 1.0) * h * regularised2 ** ((m - 3.0) / 2.0) * rate2_du * rate2_v
+        # psi'(s) and psi''(s) in s = regularised2.
+        d1 = 0.5 * h * regularised2 ** ((m - 1.0) / 2.0) + 0.5 * b * regularised2 ** (m / 2.0)
+        d2 = 0.25 * (m - 1.0) * h * regularised2 ** ((m - 3.0) / 2.0) + 0.25 * m * b * regularised2 ** ((m - 2.0) / 2.0)
+        secant = d1 * ufl.derivative(rate2_v, u, du)
+        rank_one = d2 * rate2_du * rate2_v
         jacobian_plastic = (secant + self.rank_one_weight * rank_one) * weight * dx_plastic
         self.jacobian = [compile(jacobian_plastic), compile(ufl.derivative(residual_volume, u, du))]
         self.rate_expression = dolfinx.fem.Expression(ufl.sqrt(rate2), self.quadrature_points())

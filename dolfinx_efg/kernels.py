@@ -274,13 +274,14 @@ class RigidPlasticKernel:
 
     def evaluate(self, data: ShapeData, u_blocks: np.ndarray, hardening: np.ndarray,
                  limiting_rate: float, penalty: float, need_vector=True, need_matrix=True,
-                 rank_one_weight: float = 1.0, stabilization: float = 0.0):
+                 rank_one_weight: float = 1.0, stabilization: float = 0.0, hardening_slope=None):
         """Integrate the functional over the cells of ``data``.
 
         Args:
             data: :class:`ShapeData`.
             u_blocks: (n_local_blocks, 2) velocities of all combined local blocks (mm/s).
-            hardening: (nc, nq) h(eps) at the points (MPa s^m).
+            hardening: (nc, nq) coefficient a of the flow stress ``(a + b rate) rate^m``
+                at the points (MPa s^m): h(eps) when ``hardening_slope`` is None.
             limiting_rate: rate_0 (1/s).
             penalty: alpha (MPa s).
             need_vector, need_matrix: what to compute.
@@ -290,6 +291,8 @@ class RigidPlasticKernel:
             stabilization: beta (MPa s) of the strain-rate-gradient term
                 ``beta/2 sum_q w_q |e_q - e_mean|^2`` per cell (see
                 :meth:`_stabilization`); 0: none.
+            hardening_slope: (nc, nq) b (MPa s^(m+1)) of the implicit hardening,
+                as :attr:`dolfinx_efg.forms.RigidPlasticForms.hardening_slope`; None: 0.
 
         Returns:
             (energy on these cells (N mm/s per mm, or N mm/s), residual (nc, 2k)
@@ -304,7 +307,10 @@ class RigidPlasticKernel:
         e, hoop_phi = self._strain_rates(data, ue)
         rate2 = (2.0 / 3.0) * np.einsum("cqs,cqs->cq", e, e)
         s = rate2 + limiting_rate ** 2
+        b = hardening_slope
         psi = hardening * s ** ((m + 1.0) / 2.0) / (m + 1.0)
+        if b is not None:
+            psi = psi + b * s ** ((m + 2.0) / 2.0) / (m + 2.0)
         q0 = self._penalty_row(data)                                         # C^T B at the centre
         div = np.einsum("cd,cd->c", q0, ue.reshape(nc, -1))
         energy = float(np.sum(psi * data.weight) + 0.5 * penalty * np.sum(div ** 2 * data.weight0))
@@ -312,11 +318,15 @@ class RigidPlasticKernel:
         if need_vector or need_matrix:
             # d psi / d rate2 and d2 psi / d rate2^2.
             d1 = 0.5 * hardening * s ** ((m - 1.0) / 2.0)
+            if b is not None:
+                d1 = d1 + 0.5 * b * s ** (m / 2.0)
             Bte = self._transposed_product(data.grad, hoop_phi, e)           # B^T e, (nc, nq, 2k)
             coef1 = (4.0 / 3.0) * d1 * data.weight
             residual = np.einsum("cq,cqd->cd", coef1, Bte) + (penalty * div * data.weight0)[:, None] * q0
         if need_matrix:
             d2 = 0.25 * (m - 1.0) * hardening * s ** ((m - 3.0) / 2.0)
+            if b is not None and m != 0.0:
+                d2 = d2 + 0.25 * m * b * s ** ((m - 2.0) / 2.0)
             coef2 = (16.0 / 9.0) * rank_one_weight * d2 * data.weight
             tangent = self._gradient_products(data.grad, hoop_phi, coef1)
             if rank_one_weight != 0.0:
@@ -407,7 +417,7 @@ class RigidPlasticKernel:
 
     def evaluate_chunks(self, data: ShapeData, u_blocks: np.ndarray, hardening: np.ndarray,
                         limiting_rate: float, penalty: float, need_vector=True, need_matrix=True,
-                        rank_one_weight: float = 1.0, stabilization: float = 0.0):
+                        rank_one_weight: float = 1.0, stabilization: float = 0.0, hardening_slope=None):
         """:meth:`evaluate` chunk by chunk of :meth:`ShapeData.chunks`.
 
         EFG cells differ a lot in how many nodes reach them (about 10 to 70 on
@@ -423,7 +433,8 @@ class RigidPlasticKernel:
         rate = np.zeros(data.weight.shape)
         for cells, chunk in data.chunks():
             e, r, t, chunk_rate = self.evaluate(chunk, u_blocks, hardening[cells], limiting_rate, penalty,
-                                                need_vector, need_matrix, rank_one_weight, stabilization)
+                                                need_vector, need_matrix, rank_one_weight, stabilization,
+                                                None if hardening_slope is None else hardening_slope[cells])
             energy += e
             rate[cells] = chunk_rate
             if need_vector:

@@ -88,6 +88,7 @@ class SolverSettings:
     linear_solver: str = "auto"
     tangent: str = "adaptive"
     efg_stabilization: float = 0.0
+    implicit_hardening: bool = True
     contact_tolerance: float = 1e-4
 
     def __post_init__(self):
@@ -182,6 +183,7 @@ class RigidPlasticSolver:
         self.limiting_rate = self.settings.limiting_rate_ratio * self.reference_rate
         self.kernel = RigidPlasticKernel(axisymmetric, material.rate_sensitivity)
         self.rank_one_weight = 1.0   # of the Newton tangent; see newton()
+        self._step_dt = None         # length of the step being solved (s); None: explicit hardening
         #: beta (MPa s) of the kernels' strain-rate-gradient stabilisation of meshless cells.
         self.efg_stabilization = self.settings.efg_stabilization * self.reference_stress / self.reference_rate
         edges = discretization.boundary_edges[discretization.boundary_edge_owned]
@@ -243,6 +245,7 @@ class RigidPlasticSolver:
         else:
             self.custom_strain, self.custom_rate = [], []
         self.custom_hardening = [self.material.hardening(a) for a in self.custom_strain]
+        self.custom_slope = [None for _ in self.custom_strain]
         self._build_system()
         self._previous = None
 
@@ -362,30 +365,39 @@ class RigidPlasticSolver:
         transfer = _bilinear_transfer(self.forms.quadrature_points(), points)
         old_interface_row = np.full(fe.n_cells_owned, -1)
         old_interface_row[old.interface_cells] = np.arange(len(old.interface_cells))
-        old_parts = {p["name"]: a for p, a in zip(old.parts, self.custom_strain)}
 
-        def custom_history(old_cells):
-            """EFG-rule strain of old DOLFINx cells (interface rows kept, FE cells transferred)."""
-            out = self.effective_strain[old_cells] @ transfer.T
+        def custom_history(old_cells, fe_field, old_parts):
+            """EFG-rule values of old DOLFINx cells (interface rows kept, FE cells transferred)."""
+            out = fe_field[old_cells] @ transfer.T
             rows = old_interface_row[old_cells]
             if np.any(rows >= 0):
                 out[rows >= 0] = old_parts["interface"][rows[rows >= 0]]
             return out
 
-        background = custom_history(maps["new_background_old_cells"])
-        if "efg" in old_parts:
-            background = np.vstack([old_parts["efg"], background])
-        strain_custom = [background]
-        strain_fe = None
-        if new.has_fe:
-            strain_fe = self.effective_strain[maps["old_cell_of_new"]]
-            if comm.allreduce(len(new.interface_cells), op=MPI.MAX):
-                strain_custom.append(custom_history(maps["old_cell_of_new"][new.interface_cells]))
+        # Strain and the last step's rate (the implicit hardening's reference) go the same way.
+        transferred = []
+        for fe_field, custom_fields in ((self.effective_strain, self.custom_strain),
+                                        (self.effective_rate, self.custom_rate)):
+            old_parts = {p["name"]: a for p, a in zip(old.parts, custom_fields)}
+            background = custom_history(maps["new_background_old_cells"], fe_field, old_parts)
+            if "efg" in old_parts:
+                background = np.vstack([old_parts["efg"], background])
+            field_custom, field_fe = [background], None
+            if new.has_fe:
+                field_fe = fe_field[maps["old_cell_of_new"]]
+                if comm.allreduce(len(new.interface_cells), op=MPI.MAX):
+                    field_custom.append(custom_history(maps["old_cell_of_new"][new.interface_cells], fe_field,
+                                                       old_parts))
+            transferred.append((field_fe, field_custom))
+        (strain_fe, strain_custom), (rate_fe, rate_custom) = transferred
         contact_old = self.contact
         dies, planes = contact_old.dies, contact_old.planes
         active = [union_array(a.astype(float)) for a in contact_old.die_active]
         multipliers = [union_array(m) for m in contact_old.die_multiplier]
         self._setup_discretization(new, strain_fe, strain_custom, u_fe, u_extra)
+        if rate_fe is not None:
+            self.effective_rate = rate_fe
+        self.custom_rate = rate_custom
         self.contact = self._new_contact(dies, planes)
         self.contact.set_friction_state(np.zeros(new.n_local), self.friction_velocity)
         for k in range(len(dies)):
@@ -430,9 +442,47 @@ class RigidPlasticSolver:
             self.u_extra = self.disc.efg.global_values(extra_owned.reshape(-1, 2))
 
     def _set_hardening(self, strain_fe, strain_custom):
+        """Flow-stress coefficients at the points for the step's solve (see :meth:`_hardening_coefficients`)."""
         if self.forms is not None:
-            self.forms.hardening.x.array[self.qp_dofs.ravel()] = self.material.hardening(strain_fe).ravel()
-        self.custom_hardening = [self.material.hardening(a) for a in strain_custom]
+            a, b = self._hardening_coefficients(strain_fe, self.effective_rate)
+            dofs = self.qp_dofs.ravel()
+            self.forms.hardening.x.array[dofs] = a.ravel()
+            self.forms.hardening_slope.x.array[dofs] = 0.0 if b is None else b.ravel()
+        pairs = [self._hardening_coefficients(a, r) for a, r in zip(strain_custom, self.custom_rate)]
+        self.custom_hardening = [a for a, _ in pairs]
+        self.custom_slope = [b for _, b in pairs]
+
+    def _hardening_coefficients(self, strain, previous_rate):
+        """(a, b) of the flow stress ``(a + b rate) rate^m`` at the points of a step.
+
+        Explicit hardening (``h(eps_n) rate^m``, the flow stress at the step's
+        start) feeds back with a one-step delay: where a step strains a point a
+        little more, the next step finds it harder, and along the near-free
+        mechanism directions of a rate-independent functional the velocity
+        answers that with a large opposite change; measured on full EFG
+        (frictionless, n = 0.1) the non-linear part of the flow grows x1000
+        per step (x10-30 with n = 0). With ``implicit_hardening`` the flow
+        stress is ``(h_n + b (rate - rate_prev)) rate^m`` with ``b = dt
+        dh/deps`` the secant slope over the increment ``dt rate_prev``: equal to
+        the explicit one where the rate repeats the previous step's, and the
+        backward-Euler ``h(eps_n + dt rate)`` to first order otherwise, so the
+        feedback acts within the solve and damps. Its potential ``a
+        s^((m+1)/2)/(m+1) + b s^((m+2)/2)/(m+2)`` (``s`` the regularised
+        rate squared) keeps the functional convex; ``b`` is capped so that
+        ``a >= h_n / 2`` and is 0 for softening.
+
+        Returns:
+            (a (MPa s^m), b (MPa s^(m+1)) or None when explicit).
+        """
+        h = self.material.hardening(strain)
+        dt = self._step_dt
+        # The first step has no previous rate to refer to: explicit there.
+        if dt is None or not self.settings.implicit_hardening or not self.history:
+            return h, None
+        rate = np.maximum(previous_rate, self.limiting_rate)
+        b = (self.material.hardening(strain + dt * rate) - h) / rate
+        b = np.clip(b, 0.0, 0.5 * h / rate)
+        return h - b * rate, b
 
     def _nodal_flow_stress(self, strain_fe, rate_fe, strain_custom, rate_custom):
         """Cell-averaged flow stress lumped to nodes (MPa), consistent in parallel."""
@@ -455,11 +505,11 @@ class RigidPlasticSolver:
         """Kernel energy and (blocks, residual) / (blocks, tangent) lists of the custom cells."""
         start = time.perf_counter()
         energy, residuals, tangents, rates = 0.0, [], [], []
-        for part, hardening in zip(self.disc.parts, self.custom_hardening):
+        for part, hardening, slope in zip(self.disc.parts, self.custom_hardening, self.custom_slope):
             data = part["data"]
             e, r, t, rate = self.kernel.evaluate_chunks(data, u_blocks, hardening, self.limiting_rate,
                                                         self.alpha, need_vector, need_matrix,
-                                                        self.rank_one_weight, self.efg_stabilization)
+                                                        self.rank_one_weight, self.efg_stabilization, slope)
             energy += e
             rates.append(rate)
             residuals += r
@@ -680,6 +730,7 @@ class RigidPlasticSolver:
     def _advance_once(self, dt, x0, d0, strain0):
         dies = self.contact.dies
         strain_fe0, strain_custom0 = strain0
+        self._step_dt = dt
         self.prepare_step_state()
         iterations, reactions = self._solve_at(x0, strain_fe0, strain_custom0, d0)
         rate_fe0, rate_custom0 = self._rates()
