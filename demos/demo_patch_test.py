@@ -67,7 +67,8 @@ def parse_args(argv=None):
 # ## The distorted patch and its three zones
 
 # +
-def build(args, comm=MPI.COMM_WORLD):
+def build(args, comm=MPI.COMM_WORLD, convert=True):
+    """The distorted patch; ``convert=False`` keeps every cell FE (the plain-FE reference)."""
     billet = de.rectangular_billet(SIZE, SIZE, args.cells, args.cells, comm=comm)
     fe = de.FEMesh(billet.mesh)
     x = fe.coordinates()
@@ -78,7 +79,7 @@ def build(args, comm=MPI.COMM_WORLD):
     fe.set_coordinates(x + inside[:, None] * shift)
     centroids = fe.coordinates()[fe.cells[: fe.n_cells_owned]].mean(axis=1)
     converting = np.all(np.abs(centroids - SIZE / 2) < 0.15 * SIZE, axis=1)
-    disc = de.Discretization.coupled(fe, converting, quadrature_degree=args.quadrature_degree)[0]
+    disc = de.Discretization.coupled(fe, converting, quadrature_degree=args.quadrature_degree)[0] if convert else fe
     # A die far above the patch: the solver needs a moving reference die; it never touches.
     far = de.flat_die("far", 10 * SIZE, "down", velocity=(0.0, -1.0))
     solver = de.RigidPlasticSolver(disc, de.PowerLaw(10.0, 0.0, m=1.0), [far], height=SIZE)
@@ -102,7 +103,8 @@ def boundary_dofs(solver):
 
 def solve(solver):
     solver.prepare_step_state()
-    solver.disc.update()
+    if solver.disc.has_custom:
+        solver.disc.update()
     solver.set_velocity(np.zeros_like(solver.get_velocity()))
     residual, A = solver.residual_and_tangent()          # linear problem: r(u) = A u
     rows, values = boundary_dofs(solver)

@@ -103,6 +103,7 @@ class ContactManager:
         self.kappa = np.zeros(n)
         self.shear_yield = np.zeros(n)
         self.friction_velocity = 1.0
+        self._sets = None
 
     # -- state -----------------------------------------------------------------
     def state(self):
@@ -114,6 +115,7 @@ class ContactManager:
         self.die_active = [a.copy() for a in active]
         self.die_multiplier = [m.copy() for m in multipliers]
         self.plane_multiplier = [m.copy() for m in plane_multipliers]
+        self._sets = None
 
     def set_penalty(self, alpha: float, x: np.ndarray, cell_size: float, factor: float):
         """Nodal penalty kappa_I = factor * alpha * w_I (see module doc)."""
@@ -130,6 +132,7 @@ class ContactManager:
         """
         boundary = self.fe_mesh.boundary_nodes
         x = x.copy()
+        self._sets = None
         for k, die in enumerate(self.dies):
             active = self.die_active[k]
             candidates = np.flatnonzero(boundary | active)
@@ -152,6 +155,7 @@ class ContactManager:
 
     def update_normals(self, x: np.ndarray):
         """Die normals of the active nodes at configuration ``x`` (dies where they are)."""
+        self._sets = None
         for k, die in enumerate(self.dies):
             idx = np.flatnonzero(self.die_active[k])
             if idx.size:
@@ -179,6 +183,7 @@ class ContactManager:
 
     def refresh_active_ghosts(self):
         """Owners decide contact (release); copy their decision to ghosts."""
+        self._sets = None
         for k in range(len(self.dies)):
             self.die_active[k] = self.fe_mesh.owner_values(self.die_active[k].astype(float)) > 0.5
 
@@ -188,6 +193,7 @@ class ContactManager:
 
         Collective; call after the active sets or the configuration change.
         """
+        self._sets = None
         self._friction = []
         for k, die in enumerate(self.dies):
             if die.friction > 0.0:
@@ -197,24 +203,35 @@ class ContactManager:
                 self._friction.append(None)
 
     def _terms(self):
-        """(nodes, normals, die velocity, multipliers, friction coefficients) per constraint set."""
-        for k, die in enumerate(self.dies):
-            idx = np.flatnonzero(self.die_active[k] & self.owned)
-            friction = None if self._friction[k] is None else self._friction[k][idx]
-            yield idx, self.die_normal[k][idx], die.velocity, self.die_multiplier[k], friction
-        for p, plane in enumerate(self.planes):
-            idx = np.flatnonzero(self.plane_nodes[p] & self.owned)
-            yield idx, np.broadcast_to(plane.normal, (idx.size, 2)), np.zeros(2), \
-                self.plane_multiplier[p], None
+        """(nodes, normals, die velocity, multipliers, friction coefficients) per constraint set.
 
-    def _kernel(self, idx, normal, velocity, multiplier, friction, u_nodes, need_matrix=True):
-        """(energy, force (n, 2), stiffness (n, 2, 2) or None) of one constraint set."""
+        The node sets, normals and friction coefficients are gathered once per
+        state (a Newton iteration uses them five times or more); every method that
+        changes active sets or normals drops them. The multiplier arrays are
+        looked up live (they are updated in place during the iterations).
+        """
+        if self._sets is None:
+            sets = []
+            for k, die in enumerate(self.dies):
+                idx = np.flatnonzero(self.die_active[k] & self.owned)
+                friction = None if self._friction[k] is None else self._friction[k][idx]
+                sets.append((idx, self.die_normal[k][idx], die.velocity, friction))
+            for p, plane in enumerate(self.planes):
+                idx = np.flatnonzero(self.plane_nodes[p] & self.owned)
+                sets.append((idx, np.broadcast_to(plane.normal, (idx.size, 2)), np.zeros(2), None))
+            self._sets = sets
+        multipliers = self.die_multiplier + self.plane_multiplier
+        return [(idx, normal, velocity, multiplier, friction)
+                for (idx, normal, velocity, friction), multiplier in zip(self._sets, multipliers)]
+
+    def _kernel(self, idx, normal, velocity, multiplier, friction, u_nodes, need_matrix=True, need_vector=True):
+        """(energy, force (n, 2) or None, stiffness (n, 2, 2) or None) of one constraint set."""
         u0 = self.friction_velocity
         rel = u_nodes[idx] - velocity
         gap_rate = np.einsum("ij,ij->i", rel, normal)
         kappa, lam = self.kappa[idx], multiplier[idx]
-        energy = np.sum(0.5 * kappa * gap_rate ** 2 + lam * gap_rate)
-        force = (kappa * gap_rate + lam)[:, None] * normal
+        energy = float(np.dot(0.5 * kappa * gap_rate + lam, gap_rate))
+        force = (kappa * gap_rate + lam)[:, None] * normal if need_vector else None
         stiff = kappa[:, None, None] * normal[:, :, None] * normal[:, None, :] if need_matrix else None
         if friction is not None:
             tangent = np.stack([-normal[:, 1], normal[:, 0]], axis=1)
@@ -222,11 +239,20 @@ class ContactManager:
             ratio = slip / u0
             energy += np.sum(friction * (np.abs(slip) * np.arctan(np.abs(ratio))
                                          - 0.5 * u0 * np.log1p(ratio ** 2)))
-            force += (friction * np.arctan(ratio))[:, None] * tangent
+            if need_vector:
+                force += (friction * np.arctan(ratio))[:, None] * tangent
             if need_matrix:
                 stiff += (friction * u0 / (u0 ** 2 + slip ** 2))[:, None, None] * \
                     tangent[:, :, None] * tangent[:, None, :]
         return energy, force, stiff
+
+    def energy(self, u_nodes: np.ndarray) -> float:
+        """Energy of all constraints and friction on this rank (the line search's only need).
+
+        Uses the state of the last :meth:`prepare`; ``u_nodes`` (n_local, 2) in mm/s.
+        """
+        return sum(self._kernel(idx, normal, velocity, multiplier, friction, u_nodes, False, False)[0]
+                   for idx, normal, velocity, multiplier, friction in self._terms() if idx.size)
 
     def contributions(self, u_nodes: np.ndarray, need_matrix=True):
         """Energy, residual and tangent blocks of all constraints and friction.
@@ -268,16 +294,28 @@ class ContactManager:
             forces.append(out)
         return forces
 
-    def update_multipliers(self, u_nodes: np.ndarray) -> float:
-        """Augmented-Lagrangian update; returns max |g| over owned constrained nodes (mm/s)."""
+    def update_multipliers(self, u_nodes: np.ndarray, skip_below: float = 0.0) -> float:
+        """Augmented-Lagrangian update; returns max |g| over all constrained nodes (mm/s).
+
+        Args:
+            u_nodes: (n_local, 2) velocities at the nodes (mm/s).
+            skip_below: no update at all when max |g| over all ranks is at most
+                this (mm/s): the constraint already holds to tolerance, and the
+                update would only shift the contact force by kappa g and
+                unbalance a converged residual (collective decision).
+        """
         worst = 0.0
+        gaps = []
         for idx, normal, velocity, multiplier, _ in self._terms():
-            if idx.size == 0:
-                continue
             gap_rate = np.einsum("ij,ij->i", u_nodes[idx] - velocity, normal)
-            multiplier[idx] += self.kappa[idx] * gap_rate
-            worst = max(worst, float(np.max(np.abs(gap_rate))))
-        return self.fe_mesh.comm.allreduce(worst, op=MPI.MAX)
+            gaps.append((idx, multiplier, gap_rate))
+            if idx.size:
+                worst = max(worst, float(np.max(np.abs(gap_rate))))
+        worst = self.fe_mesh.comm.allreduce(worst, op=MPI.MAX)
+        if worst > skip_below:
+            for idx, multiplier, gap_rate in gaps:
+                multiplier[idx] += self.kappa[idx] * gap_rate
+        return worst
 
     def constraint_violation(self, u_nodes: np.ndarray) -> float:
         """max |g| (mm/s) over all constrained nodes, all ranks."""
@@ -306,6 +344,7 @@ class ContactManager:
             tensile = idx[pressure < -1e-6 * scale]
             self.die_active[k][tensile] = False
             self.die_multiplier[k][tensile] = 0.0
+            self._sets = None
             released += tensile.size
         released = self.fe_mesh.comm.allreduce(released, op=MPI.SUM)
         if released:

@@ -46,3 +46,75 @@ def test_cost_vs_efg_writes_its_report(tmp_path_factory):
     if MPI.COMM_WORLD.rank == 0:
         with open(os.path.join(out, "cost_vs_efg.json")) as f:
             assert set(json.load(f)) == {"extrusion"}
+
+
+def shared_tmp(tmp_path_factory, name):
+    out = str(tmp_path_factory.mktemp(name)) if MPI.COMM_WORLD.rank == 0 else None
+    return MPI.COMM_WORLD.bcast(out)
+
+
+def test_overhead_pure_fe_plain_solver_matches_the_plugin(tmp_path_factory):
+    """Dirichlet (plain DOLFINx) and die contact (plugin fe) give the same loads on frictionless upsetting."""
+    out = shared_tmp(tmp_path_factory, "overhead")
+    report = load("overhead_pure_fe").main(["--out", out, "--cells", "6", "--reduction", "0.04", "--step", "0.01",
+                                            "--repeats", "1"])
+    assert report["problem"]["steps"] == 4 and report["same_strokes"]
+    assert report["load_max_relative_difference"] < 1e-6
+    assert report["plain_load_error_vs_exact"] < 1e-3 and report["plugin_load_error_vs_exact"] < 1e-3
+    assert abs(report["plain_volume_change"] - report["plugin_volume_change"]) < 1e-7
+    # Newton counts agree to one iteration per step (the augmented Lagrangian of the first step).
+    plain, plugin = report["plain_iterations_per_step"], report["plugin_iterations_per_step"]
+    assert len(plain) == len(plugin) == 4 and all(abs(a - b) <= 1 for a, b in zip(plain, plugin))
+    assert report["ratio"] == report["plugin_wall_s"] / report["plain_wall_s"] > 0.0
+    friction = report["plugin_friction_0.3"]
+    assert friction["final_load_N_per_mm"] > 1.02 * report["final_load_N_per_mm"]["plugin"]
+    if MPI.COMM_WORLD.rank == 0:
+        with open(os.path.join(out, "overhead_pure_fe.json")) as f:
+            assert json.load(f)["target_ratio"] == 1.10
+
+
+def test_error_vs_runtime_quick(tmp_path_factory):
+    import csv
+
+    out = shared_tmp(tmp_path_factory, "error_vs_runtime")
+    module = load("error_vs_runtime")
+    rows = module.main(["--out", out, "--quick", "--quiet"])
+    by = {(r["case"], r["method"], r["resolution"]): r for r in rows}
+    quick = module.QUICK
+    for case in ("frictionless", "friction"):
+        for method, resolutions in quick["upsetting"].items():
+            assert all((case, method, n) in by for n in resolutions)
+    assert {m for c, m, _ in by if c == "patch"} == {"fe", "coupled"}
+    # Frictionless FE is homogeneous compression: only the time step's error remains.
+    fe = [by["frictionless", "fe", n]["error"] for n in quick["upsetting"]["fe"]]
+    assert all(0.0 < e < 1e-3 for e in fe)
+    assert all(by["frictionless", m, 4]["error"] < 1e-3 for m in ("efg", "coupled", "adaptive"))
+    # With friction the FE load converges with resolution towards the finest run (the reference).
+    friction = [by["friction", "fe", n]["error"] for n in quick["upsetting"]["fe"]]
+    assert friction[0] > friction[1] > friction[2] == 0.0 and friction[0] < 0.05
+    # Nothing distorts in so short a stroke: adaptive converts nothing and is the FE run.
+    for n in quick["upsetting"]["adaptive"]:
+        assert by["friction", "adaptive", n]["conversions"] == 0
+        assert by["friction", "adaptive", n]["error"] == pytest.approx(by["friction", "fe", n]["error"], abs=1e-9)
+    assert all(by["patch", m, n]["error"] < 1e-9 for m in ("fe", "coupled") for n in quick["patch"][m])
+    assert by["patch", "coupled", 8]["dofs"] > by["patch", "fe", 8]["dofs"]
+    if MPI.COMM_WORLD.rank == 0:
+        with open(os.path.join(out, "error_vs_runtime.csv")) as f:
+            table = list(csv.reader(f))
+        assert table[0] == ["case", "method", "resolution", "nodes", "dofs", "wall_time_s", "newton_iterations",
+                            "error"]
+        assert len(table) == 1 + len(rows)
+        assert all(float(r[5]) > 0.0 and int(r[6]) >= 1 for r in table[1:])
+        with open(os.path.join(out, "error_vs_runtime.md")) as f:
+            text = f.read()
+        assert text.count("Pareto front") == 3
+        assert os.path.getsize(os.path.join(out, "error_vs_runtime.png")) > 10_000
+
+
+def test_pareto_front_keeps_only_undominated_rows():
+    front = load("error_vs_runtime").pareto_front([
+        {"method": "a", "wall_time_s": 1.0, "error": 1e-2}, {"method": "b", "wall_time_s": 2.0, "error": 1e-3},
+        {"method": "c", "wall_time_s": 3.0, "error": 1e-2}, {"method": "d", "wall_time_s": 0.5, "error": 0.0},
+        {"method": "e", "wall_time_s": 0.1, "error": float("nan")}, {"method": "f", "wall_time_s": 2.0, "error": 5e-3},
+        {"method": "g", "wall_time_s": 9.0, "error": 0.9995e-3}])     # 0.05 % more accurate than b: a tie
+    assert [r["method"] for r in front] == ["a", "b"]
