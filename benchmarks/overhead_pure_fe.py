@@ -295,9 +295,15 @@ def exact_load(stroke):
     return 2.0 / np.sqrt(3.0) * MATERIAL.flow_stress(strain) * WIDTH * HEIGHT / h
 
 
+def matching_settings(time_integration="ab2"):
+    """Plugin settings whose algorithm is the plain solver's: exact Newton tangent and the
+    flow stress at the step's start (explicit hardening), as the plain solver implements."""
+    return de.SolverSettings(time_integration=time_integration, implicit_hardening=False, tangent="newton")
+
+
 def measure(cells, stroke, step, repeats, comm=MPI.COMM_WORLD, time_integration="ab2"):
     """Alternate plain and plugin runs ``repeats`` times; best wall times and the last runs' data."""
-    settings = de.SolverSettings(time_integration=time_integration)
+    settings = matching_settings(time_integration)
     best = {"plain": np.inf, "plugin": np.inf, "plain_setup": np.inf, "plugin_setup": np.inf}
     for _ in range(repeats):
         mesh = billet_mesh(cells, comm)
@@ -384,7 +390,7 @@ def main(argv=None):
         "target_ratio": 1.10,
     }
     if not args.no_friction_case:
-        friction, setup = plugin_solver(args.cells, 0.3, comm, de.SolverSettings(time_integration=args.time_integration))
+        friction, setup = plugin_solver(args.cells, 0.3, comm, matching_settings(args.time_integration))
         friction.run(stroke, step)
         report["plugin_friction_0.3"] = {
             "wall_s": comm.allreduce(friction.wall_time, op=MPI.MAX), "setup_s": setup,
@@ -393,7 +399,7 @@ def main(argv=None):
             "final_load_N_per_mm": friction.history[-1].load,
             "final_contact_nodes": friction.history[-1].contact_nodes}
     if args.profile:
-        profile_text = profile_plugin(args.cells, stroke, step, de.SolverSettings(time_integration=args.time_integration))
+        profile_text = profile_plugin(args.cells, stroke, step, matching_settings(args.time_integration))
     if comm.rank == 0:
         os.makedirs(args.out, exist_ok=True)
         if args.profile:
