@@ -82,6 +82,8 @@ class AdaptiveConversion:
         region through :meth:`Discretization.grow` (cells already EFG stay EFG).
         """
         solver = self.solver
+        if not solver.disc.has_fe:       # everything is meshless already: nothing left to watch
+            return None
         mask, count = self.distorted()
         if count == 0:
             return None

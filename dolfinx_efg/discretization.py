@@ -455,24 +455,43 @@ class Discretization:
         nfe = self.n_fe_local
         if constrained_edges is None:
             return blocks, weights
-        edges = self.boundary_edges[constrained_edges]
-        edges = edges[np.all(edges >= nfe, axis=1)]
-        if len(edges) == 0:
+        all_edges = self.boundary_edges[constrained_edges]
+        edges = all_edges[np.all(all_edges >= nfe, axis=1)]
+        # Constrained edges from an EFG node to an FE node (the boundary of an interface
+        # element): the EFG node's row also averages over them, with its hat and the MLS
+        # field, so the meshless field is held on the die up to the first FE node (with
+        # EFG-only edges the interface edge is free between its end nodes and the surface
+        # there leaves the die). Gathered: EFG rows are replicated, FE nodes are not.
+        mixed = all_edges[(all_edges >= nfe).sum(axis=1) == 1]
+        owned = self.boundary_edge_owned[constrained_edges][(all_edges >= nfe).sum(axis=1) == 1]
+        mixed = mixed[owned]
+        efg_end = np.where(mixed[:, 0] >= nfe, mixed[:, 0], mixed[:, 1])
+        fe_end = np.where(mixed[:, 0] >= nfe, mixed[:, 1], mixed[:, 0])
+        x_local = self.coordinates()
+        gathered = self.comm.allgather((efg.local_to_global[efg_end - nfe], x_local[fe_end]))
+        mixed_g = np.concatenate([a for a, _ in gathered]).astype(np.int64)
+        mixed_x = np.concatenate([b for _, b in gathered]).reshape(-1, 2)
+        if len(edges) == 0 and len(mixed_g) == 0:
             return blocks, weights
         g = efg.local_to_global[edges - nfe]                       # global EFG ids (m, 2)
         t = 0.5 + np.array([-0.5, 0.5]) / np.sqrt(3.0)
-        xa, xb = efg.x[g[:, 0]], efg.x[g[:, 1]]
+        # Edge end points: EFG-EFG edges, then mixed edges (EFG end first, its row only).
+        xa = np.concatenate([efg.x[g[:, 0]], efg.x[mixed_g]]).reshape(-1, 2)
+        xb = np.concatenate([efg.x[g[:, 1]], mixed_x]).reshape(-1, 2)
+        end_nodes = np.concatenate([g.reshape(-1, 2), np.stack([mixed_g, np.full(len(mixed_g), -1)], axis=1)])
         points = (xa[:, None, :] * (1.0 - t)[None, :, None] + xb[:, None, :] * t[None, :, None])   # (m, 2, 2)
         length = np.linalg.norm(xb - xa, axis=1)
-        w = 0.5 * length[:, None] * (points[..., 0] if self.axisymmetric else np.ones((len(g), 2)))
+        w = 0.5 * length[:, None] * (points[..., 0] if self.axisymmetric else np.ones((len(xa), 2)))
         phi = efg.shape_rows(points.reshape(-1, 2), radius_factor)[0].tocoo()
         point_edge, point_t = phi.row // 2, phi.row % 2
         hat = np.stack([1.0 - t, t], axis=1)                        # (gauss, endpoint)
         rows, cols, vals = [], [], []
         for end in (0, 1):
-            rows.append(g[point_edge, end])
-            cols.append(phi.col)
-            vals.append(w[point_edge, point_t] * hat[point_t, end] * phi.data)
+            node = end_nodes[point_edge, end]
+            keep = node >= 0
+            rows.append(node[keep])
+            cols.append(phi.col[keep])
+            vals.append((w[point_edge, point_t] * hat[point_t, end] * phi.data)[keep])
         n = efg.n
         average = scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                                           shape=(n, n))
