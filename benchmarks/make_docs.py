@@ -1,0 +1,190 @@
+"""Regenerate ``docs/benchmarks.md`` from fresh runs of every benchmark (issue 6).
+
+    .venv/bin/python benchmarks/make_docs.py [--out docs] [--quick]      (or: make docs)
+
+Runs, one after the other in separate processes (so each starts cold, as a
+user's run would): ``overhead_pure_fe.py``, ``error_vs_runtime.py``,
+``cost_vs_efg.py``, ``efg_cost.py`` and ``stability_sweep.py``, each writing into
+``<out>/benchmarks/<name>/``; then writes ``<out>/benchmarks.md`` with the
+targets of the issue against the measured values, each benchmark's table and
+plots, the machine (cores, load average at the start) and the commands. Nothing
+in the page is typed by hand: every number comes from the files the scripts
+wrote in this run. ``--quick`` passes the scripts' small configurations (for the
+test suite; the page then says so).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+#: The issue's targets: (label, key function on the collected results, comparison, value).
+PAPER = {"forging": 1246.6 / 400.8, "extrusion": 1059.8 / 163.6}
+
+
+def benchmark_commands(quick: bool):
+    """(name, script, arguments) of every benchmark, full or quick configuration."""
+    if quick:
+        return [("overhead_pure_fe", "overhead_pure_fe.py", ["--reduction", "0.05", "--repeats", "1",
+                                                             "--cells", "8", "--no-friction-case"]),
+                ("error_vs_runtime", "error_vs_runtime.py", ["--quick", "--quiet"]),
+                ("cost_vs_efg", "cost_vs_efg.py", ["--scenes", "extrusion", "--stroke", "0.2"]),
+                ("efg_cost", "efg_cost.py", ["--steps", "1", "--cells", "8"]),
+                ("stability_sweep", "stability_sweep.py", ["--quick"])]
+    return [("overhead_pure_fe", "overhead_pure_fe.py", ["--repeats", "3"]),
+            ("error_vs_runtime", "error_vs_runtime.py", ["--quiet"]),
+            ("cost_vs_efg", "cost_vs_efg.py", []),
+            ("efg_cost", "efg_cost.py", []),
+            ("stability_sweep", "stability_sweep.py", [])]
+
+
+def run_all(out: str, quick: bool, python: str):
+    """Run every benchmark script; returns {name: (command, wall s, return code, output dir)}."""
+    runs = {}
+    for name, script, arguments in benchmark_commands(quick):
+        target = os.path.join(out, "benchmarks", name)
+        os.makedirs(target, exist_ok=True)
+        command = [python, os.path.join(HERE, script), "--out", target] + arguments
+        start = time.perf_counter()
+        with open(os.path.join(target, "log.txt"), "w") as log:
+            code = subprocess.call(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        runs[name] = (command, time.perf_counter() - start, code, target)
+        print(f"{name:18s} exit {code} in {runs[name][1]:7.1f} s", file=sys.stderr)
+    return runs
+
+
+def _load(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def _relative(command):
+    return " ".join(os.path.relpath(c, ROOT) if os.path.isabs(c) else c for c in command[1:])
+
+
+def targets_table(results):
+    """Markdown rows: target, measured, met, from the collected JSON files."""
+    rows = []
+    overhead = results.get("overhead_pure_fe")
+    if overhead:
+        rows.append(("plugin `fe` / plain DOLFINx wall time", "<= 1.10", f"{overhead['ratio']:.2f}",
+                     overhead["ratio"] <= 1.10))
+    cost = results.get("cost_vs_efg") or {}
+    for scene, paper in PAPER.items():
+        if scene in cost:
+            r = cost[scene]
+            rows.append((f"{scene}: efg / adaptive wall time", f">= {paper:.1f} (paper)", f"{r['ratio']:.1f}",
+                         r["ratio"] >= paper))
+    limits = {"forging": 10.0, "extrusion": 5.0}
+    for scene, limit in limits.items():
+        if scene in cost:
+            wall = cost[scene]["adaptive_wall_s"]
+            full = cost[scene]["adaptive"]["stopped_by"] is None
+            rows.append((f"{scene} adaptive, full stroke, one core", f"<= {limit:.0f} s",
+                         f"{wall:.1f} s" + ("" if full else " (did not reach full stroke)"), full and wall <= limit))
+    lines = ["| target | asked | measured | met |", "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {'yes' if ok else 'no'} |" for a, b, c, ok in rows]
+    return "\n".join(lines)
+
+
+def write_page(out: str, runs: dict, quick: bool, load_average):
+    results = {}
+    for name, (_, _, code, target) in runs.items():
+        path = os.path.join(target, f"{name}.json")
+        if code == 0 and os.path.exists(path):
+            results[name] = _load(path)
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    lines = [
+        "# Benchmarks: error against run time, cost against full EFG, overhead, stability",
+        "",
+        f"Regenerated by `make docs` (`benchmarks/make_docs.py`) on {now}, {os.cpu_count()} cores, "
+        f"load average {load_average[0]:.1f} at the start, Python {platform.python_version()}."
+        + (" **Quick configuration (test run): the numbers are not the benchmarks'.**" if quick else ""),
+        "Every number below is read from the files the scripts wrote in that run.",
+        "",
+        "## Targets (issue 6)",
+        "",
+        targets_table(results),
+        "",
+        "## Runs",
+        "",
+        "| benchmark | command | wall | exit |",
+        "|---|---|---|---|",
+    ]
+    for name, (command, wall, code, _) in runs.items():
+        lines.append(f"| {name} | `{_relative(command)}` | {wall:.0f} s | {code} |")
+    lines.append("")
+    base = os.path.join(out, "benchmarks")
+    if "overhead_pure_fe" in results:
+        r = results["overhead_pure_fe"]
+        lines += ["## Plugin overhead on pure FE (`overhead_pure_fe.py`)", "",
+                  "| solver | wall (s) | Newton iterations | ms / iteration |", "|---|---|---|---|",
+                  f"| plain DOLFINx/UFL | {r['plain_wall_s']:.3f} | {r['plain_newton_iterations']} | "
+                  f"{r['plain_ms_per_iteration']:.2f} |",
+                  f"| dolfinx_efg `fe` | {r['plugin_wall_s']:.3f} | {r['plugin_newton_iterations']} | "
+                  f"{r['plugin_ms_per_iteration']:.2f} |", "",
+                  f"Ratio {r['ratio']:.3f}; load difference {r['load_max_relative_difference']:.1e}; "
+                  f"load error against the exact formula: plain {r['plain_load_error_vs_exact']:.1e}, "
+                  f"plugin {r['plugin_load_error_vs_exact']:.1e}.", ""]
+    md = os.path.join(base, "error_vs_runtime", "error_vs_runtime.md")
+    if os.path.exists(md):
+        lines += ["## Error against run time (`error_vs_runtime.py`)", "",
+                  "![error against wall time](benchmarks/error_vs_runtime/error_vs_runtime.png)", ""]
+        with open(md) as f:
+            lines += [line.rstrip("\n").replace("# ", "### ", 1) if line.startswith("# ") else line.rstrip("\n")
+                      for line in f]
+        lines.append("")
+    if "cost_vs_efg" in results:
+        lines += ["## Adaptive coupling against full EFG (`cost_vs_efg.py`)", "",
+                  "| scene | efg wall (s) | adaptive wall (s) | ratio | paper | efg ms/it (assembly + solve) | "
+                  "adaptive ms/it | adaptive events | reached (mm) |", "|---|---|---|---|---|---|---|---|---|"]
+        for scene, r in results["cost_vs_efg"].items():
+            e, a = r["efg"], r["adaptive"]
+            lines.append(f"| {scene} | {r['efg_wall_s']:.1f} | {r['adaptive_wall_s']:.1f} | {r['ratio']:.1f} | "
+                         f"{r['paper_ratio']:.1f} | {e['assembly_ms_per_iteration']:.1f} + "
+                         f"{e['solve_ms_per_iteration']:.1f} | {a['assembly_ms_per_iteration']:.1f} + "
+                         f"{a['solve_ms_per_iteration']:.1f} | {a['conversions']} | "
+                         f"{a['final_stroke_mm']:.2f} / {e['final_stroke_mm']:.2f} |")
+        lines.append("")
+    if "efg_cost" in results:
+        lines += ["## Cost of a Newton iteration, FE against EFG (`efg_cost.py`)", "", "```",
+                  json.dumps(results["efg_cost"], indent=1)[:3000], "```", ""]
+    md = os.path.join(base, "stability_sweep", "stability_sweep.md")
+    if os.path.exists(md):
+        lines += ["## Stability sweep (`stability_sweep.py`)", ""]
+        with open(md) as f:
+            lines += [line.rstrip("\n").replace("# ", "### ", 1) if line.startswith("# ") else line.rstrip("\n")
+                      for line in f]
+        lines.append("")
+    failed = [name for name, (_, _, code, _) in runs.items() if code != 0]
+    if failed:
+        lines += ["## Failed runs", "", "These scripts exited with an error (see their `log.txt`): "
+                  + ", ".join(failed), ""]
+    path = os.path.join(out, "benchmarks.md")
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return path, results
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=os.path.join(ROOT, "docs"))
+    parser.add_argument("--quick", action="store_true", help="small configurations (tests)")
+    args = parser.parse_args(argv)
+    load_average = os.getloadavg()
+    runs = run_all(args.out, args.quick, sys.executable)
+    path, _ = write_page(args.out, runs, args.quick, load_average)
+    print(path)
+    return 0 if all(code == 0 for _, _, code, _ in runs.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
