@@ -2,7 +2,7 @@
 
 Runs a scene with ``--method {adaptive,fe,efg}`` and writes the outputs every
 scene shares: ``load_stroke.csv``, ``summary.json`` (the upsetting demo's keys
-plus ``conversions`` and ``stopped_by``), snapshot and contour PNGs at the
+plus ``conversions``, ``refinements`` and ``stopped_by``), snapshot and contour PNGs at the
 snapshot strokes, and a ParaView time series. ``fe`` runs until the mesh fails
 (an inverted cell, a quality beyond the hard limits, or a diverging Newton
 solve) and reports where it stopped, as a plain FE code without remeshing
@@ -22,6 +22,7 @@ import dolfinx_efg as de
 from dolfinx_efg import output
 from dolfinx_efg.adaptive import AdaptiveConversion
 from dolfinx_efg.quality import ConversionCriteria, aspect_ratio, interior_angles, inverted_cells
+from dolfinx_efg.refinement import RefinementCriteria
 
 METHODS = ("adaptive", "fe", "efg")
 #: Beyond these a quadrilateral is useless for FE: the fe method stops there.
@@ -41,6 +42,13 @@ def add_common_arguments(parser, stroke, step, friction=0.3):
     parser.add_argument("--max-aspect", type=float, default=3.5, help="conversion limit")
     parser.add_argument("--max-interference", type=float, default=0.05,
                         help="conversion limit: die interference / original edge length")
+    parser.add_argument("--refine-interference", type=float, default=0.05,
+                        help="boundary node refinement: split an EFG boundary segment near a die whose die "
+                             "interference / original length exceeds this (inf: never)")
+    parser.add_argument("--refine-length", type=float, default=1.5,
+                        help="boundary node refinement: split an EFG boundary segment near a die longer than "
+                             "this times the initial boundary edge length (inf: never)")
+    parser.add_argument("--no-refine", action="store_true", help="switch boundary node refinement off")
     parser.add_argument("--no-output-files", action="store_true", help="skip PNGs and the time series")
     parser.add_argument("--quiet", action="store_true")
 
@@ -56,6 +64,13 @@ def check_common_arguments(parser, args):
         args.criteria = ConversionCriteria(args.min_angle, args.max_angle, args.max_aspect, args.max_interference)
     except ValueError as error:
         parser.error(f"conversion limits: {error}")
+    args.refinement = None
+    if not args.no_refine:
+        try:
+            args.refinement = RefinementCriteria(max_interference=args.refine_interference,
+                                                 max_length_ratio=args.refine_length)
+        except ValueError as error:
+            parser.error(f"refinement limits: {error}")
 
 
 def mesh_failure(solver):
@@ -83,8 +98,8 @@ def run_scene(name, args, solver, snapshots, extra_summary=None, after_step=None
     comm = solver.comm
     start = time.perf_counter()
     volume_initial = solver.volume()
-    monitor = AdaptiveConversion(solver, args.criteria, args.alpha_scale, args.quadrature_degree) \
-        if args.method == "adaptive" else None
+    monitor = AdaptiveConversion(solver, args.criteria, args.alpha_scale, args.quadrature_degree,
+                                 getattr(args, "refinement", None)) if args.method == "adaptive" else None
     series = None
     write_files = args.out is not None and not args.no_output_files
     if write_files:
@@ -108,11 +123,15 @@ def run_scene(name, args, solver, snapshots, extra_summary=None, after_step=None
                 progress.update(record.dt * speed)
                 progress.set_postfix(stroke=f"{solver.stroke():.2f}", newton=record.iterations)
             if monitor is not None:
-                event = monitor.check()
+                event, refinement = monitor.after_step()
                 if event and comm.rank == 0 and not args.quiet:
                     print(f"conversion at {event['stroke_mm']:.3f} mm: {event['cells_converted']} cells, "
                           f"{event['efg_nodes']} EFG nodes, {event['interface_cells']} interface cells",
                           file=sys.stderr)
+                if refinement and comm.rank == 0 and not args.quiet:
+                    print(f"refinement at {refinement['stroke_mm']:.3f} mm: {refinement['nodes_inserted']} nodes "
+                          f"inserted ({refinement['by_interference']} by interference, {refinement['by_length']} "
+                          f"by length), {refinement['efg_nodes']} EFG nodes", file=sys.stderr)
             if after_step is not None:
                 after_step(solver)
             if args.method == "fe":
@@ -147,7 +166,7 @@ def run_scene(name, args, solver, snapshots, extra_summary=None, after_step=None
         "n_interface_cells": comm.allreduce(len(disc.interface_cells), op=MPI.SUM), "ranks": comm.size,
         "final_stroke_mm": solver.stroke(), "final_load": float(loads[-1]) if len(loads) else 0.0,
         "contact_nodes": dict(zip((d.name for d in solver.contact.dies), solver.contact.active_counts())),
-        "conversions": solver.conversions, "stopped_by": stopped_by,
+        "conversions": solver.conversions, "refinements": solver.refinements, "stopped_by": stopped_by,
         "timings_s": solver.timings(),
     }
     summary.update(extra_summary or {})

@@ -12,6 +12,14 @@ rebuilt). The monitor costs one vectorised pass over the FE cells per step.
 
 The distortion test is global (gathered to every rank: a few hundred cells), so
 every rank decides the same boxes.
+
+Boundary node refinement (paper section "Boundary node refinement",
+:mod:`dolfinx_efg.refinement`): :meth:`AdaptiveConversion.refine` splits the EFG
+boundary segments near a die whose die interference (over their original
+length) or length exceeds the limits of a :class:`RefinementCriteria`;
+:meth:`AdaptiveConversion.after_step` runs the conversion check, then the
+refinement. The monitor keeps the reference (undeformed) position of every node
+of the view for the original lengths, through conversions and insertions.
 """
 from __future__ import annotations
 
@@ -19,6 +27,7 @@ import numpy as np
 from mpi4py import MPI
 
 from .quality import ConversionCriteria, distorted_cells, edge_interference, interference_per_cell
+from .refinement import RefinementCriteria, efg_boundary_segments, select_segments
 from .regions import bounding_boxes, cells_in_boxes
 
 __all__ = ["AdaptiveConversion"]
@@ -31,10 +40,17 @@ class AdaptiveConversion:
         solver: the solver (pure FE at the start).
         criteria: :class:`ConversionCriteria` (paper defaults: 30/150 deg, 3.5, 5 %).
         alpha_scale, quadrature_degree: EFG settings of the converted region.
+        refinement: :class:`RefinementCriteria` of :meth:`refine` (defaults), or
+            None to switch boundary node refinement off.
     """
 
-    def __init__(self, solver, criteria=None, alpha_scale=None, quadrature_degree=None):
+    def __init__(self, solver, criteria=None, alpha_scale=None, quadrature_degree=None,
+                 refinement=RefinementCriteria()):
         self.solver = solver
+        self.refinement = refinement
+        # Reference positions of the view's nodes (original lengths of EFG segments).
+        self._x0 = solver.disc.coordinates()
+        self._x0_disc = solver.disc
         self.criteria = criteria or ConversionCriteria()
         self.alpha_scale = alpha_scale
         self.quadrature_degree = quadrature_degree
@@ -100,3 +116,70 @@ class AdaptiveConversion:
         event["boxes"] = [list(map(float, b)) for b in boxes]
         self.events.append(event)
         return event
+
+    def _reference(self):
+        """(n_local, 2) reference positions of the current view's nodes (mm).
+
+        Follows the solver's last conversion through its union-id maps; a view
+        the monitor cannot trace back starts a new reference at its current
+        positions.
+        """
+        solver = self.solver
+        disc = solver.disc
+        if disc is self._x0_disc:
+            return self._x0
+        maps = getattr(solver, "conversion_maps", None)
+        old = self._x0_disc
+        if maps is not None and getattr(disc, "parent", None) is old:
+            union = np.zeros((maps["n_fe_global"] + old.n_efg, 2))
+            union[maps["old_uid"][old.owned]] = self._x0[old.owned]
+            self._x0 = solver.comm.allreduce(union, op=MPI.SUM)[maps["new_uid"]]
+        else:
+            self._x0 = disc.coordinates()
+        self._x0_disc = disc
+        return self._x0
+
+    def refine(self):
+        """After a step: boundary node refinement of the EFG region. Returns the event dict or None.
+
+        Collective; every rank takes the same decision (replicated EFG nodes and
+        contact flags). The event holds the stroke (mm), the nodes inserted (by
+        interference / by length), the EFG node count after, and the new nodes'
+        coordinates (mm).
+        """
+        solver = self.solver
+        disc = solver.disc
+        if self.refinement is None or not disc.has_custom:
+            return None
+        x0 = self._reference()
+        efg, nfe = disc.efg, disc.n_fe_local
+        l2g = efg.local_to_global
+        x0_efg = np.empty((efg.n, 2))
+        x0_efg[l2g] = x0[nfe:]
+        active = []
+        for flags in solver.contact.die_active:
+            a = np.zeros(efg.n, dtype=bool)
+            a[l2g] = flags[nfe:]
+            active.append(a)
+        segments = efg_boundary_segments(disc)
+        choice = select_segments(efg.x, x0_efg, segments, solver.contact.dies, active, self.refinement,
+                                 solver.cell_size)
+        flagged = choice["flagged"]
+        if not np.any(flagged):
+            return None
+        chosen = segments[flagged]
+        event = solver.insert_boundary_nodes(chosen, choice["points"], choice["contact_die"])
+        maps = solver.refinement_maps
+        # Reference positions: old nodes keep theirs, a new node the midpoint of its segment's.
+        x0_new = np.zeros((solver.disc.n_local, 2))
+        x0_new[maps["view_map"]] = x0
+        x0_new[maps["inserted_view"]] = 0.5 * (x0_efg[chosen[:, 0]] + x0_efg[chosen[:, 1]])
+        self._x0, self._x0_disc = x0_new, solver.disc
+        event["by_interference"] = int(np.count_nonzero(choice["by_interference"]))
+        event["by_length"] = int(np.count_nonzero(choice["by_length"]))
+        event["points"] = choice["points"].tolist()
+        return event
+
+    def after_step(self):
+        """Conversion check, then boundary node refinement: (conversion event, refinement event)."""
+        return self.check(), self.refine()

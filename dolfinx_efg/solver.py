@@ -183,6 +183,8 @@ class RigidPlasticSolver:
         self.history: list[StepRecord] = []
         self.total_iterations = 0
         self.conversions = []
+        self.refinements = []
+        self._splits = np.zeros((0, 3), np.int64)    # (a, b, inserted) global EFG ids, chronological
         self._timers = {"assembly": 0.0, "solve": 0.0, "shape_functions": 0.0, "efg_kernels": 0.0}
         self._setup_discretization(discretization)
         self.contact = self._new_contact(dies, planes)
@@ -329,6 +331,13 @@ class RigidPlasticSolver:
             alpha_scale, quadrature_degree = old.efg.alpha_scale, old.efg.quadrature_degree
         new, layers, maps = Discretization.grow(old, converting, alpha_scale or DEFAULT_ALPHA_SCALE,
                                                 quadrature_degree or DEFAULT_EFG_QUADRATURE_DEGREE)
+        if len(self._splits):
+            # Nodes of boundary refinement are no cell vertices: put them back on the boundary.
+            from .refinement import apply_splits
+            new_of_union = np.full(maps["n_fe_global"] + old.n_efg, -1, np.int64)
+            new_of_union[maps["union_efg"]] = np.arange(len(maps["union_efg"]))
+            self._splits = new_of_union[maps["n_fe_global"] + self._splits]
+            apply_splits(new, self._splits)
         comm = self.comm
         n_union = maps["n_fe_global"] + old.n_efg
         old_uid, new_uid = maps["old_uid"], maps["new_uid"]
@@ -390,6 +399,98 @@ class RigidPlasticSolver:
                  "interface_cells": comm.allreduce(len(new.interface_cells), op=MPI.SUM)}
         self.conversions.append(event)
         self.conversion_maps = maps
+        return event
+
+    def insert_boundary_nodes(self, segments, points, contact_die=None):
+        """Boundary node refinement (paper section 3): new EFG nodes on boundary segments; the run goes on.
+
+        :func:`dolfinx_efg.refinement.insert_efg_nodes` adds one EFG node per
+        segment and splits the segment; cells, FE dofs and strain history are
+        unchanged, the PETSc system is rebuilt with the new extra dofs. State
+        transfer, documented rule:
+
+        * velocity (the Newton guess of the next step): old EFG parameters are
+          kept; the new nodes' parameters solve ``sum_J phi_J(x_m) u_J = v(x_m)``
+          at the k new nodes (k x k), so the velocity at a new node is the MLS
+          interpolation of the current field at its position; elsewhere the
+          field changes by the new nodes' share of the partition of unity;
+        * Adams-Bashforth history: the previous node velocities are kept; a new
+          node's is the mean of its segment ends';
+        * contact: active sets, multipliers and symmetry-plane sets move with
+          their nodes; a new node is a contact node of ``contact_die`` (if >= 0)
+          with a zero multiplier, as a newly captured node; a new node on a
+          symmetry plane joins it.
+
+        Args:
+            segments: (k, 2) global EFG id pairs of boundary segments, the same
+                on every rank (:func:`dolfinx_efg.refinement.efg_boundary_segments`).
+            points: (k, 2) new node coordinates, mm.
+            contact_die: (k,) index of the die each new node touches, -1 none.
+        Returns:
+            dict: stroke, nodes inserted, EFG nodes after.
+        """
+        from .refinement import insert_efg_nodes
+        old = self.disc
+        if not old.has_custom:
+            raise ValueError("insert_boundary_nodes(): there is no EFG region")
+        segments = np.asarray(segments, dtype=np.int64).reshape(-1, 2)
+        points = np.asarray(points, dtype=float).reshape(-1, 2)
+        contact_die = (np.full(len(segments), -1) if contact_die is None
+                       else np.asarray(contact_die, dtype=np.int64).reshape(-1))
+        if len(points) != len(segments) or len(contact_die) != len(segments):
+            raise ValueError("segments, points and contact_die must have the same length")
+        # The field "now": MLS on the current node positions (what the next step uses).
+        old.update(constrained_edges=self._constrained_edges())
+        efg_old, nfe = old.efg, old.n_fe_local
+        phi_points = efg_old.shape_rows(points)[0]
+        new, maps = insert_efg_nodes(old, segments, points)
+        view_map, inserted_view = maps["view_map"], maps["inserted_view"]
+        old_to_new, inserted = maps["old_to_new"], maps["inserted"]
+        # Old parameters are kept; the new ones make the velocity at the new nodes
+        # the current field there (a k x k solve, k new nodes). Reproducing every
+        # nodal velocity instead (an n x n solve with the node-row matrix) was tried
+        # and dropped: with the wide eq. 16 supports of boundary midpoints in small
+        # EFG regions that matrix is ill-conditioned and the parameters oscillate.
+        v_points = phi_points @ self.u_extra
+        u_extra = np.zeros((new.n_efg, 2))
+        u_extra[old_to_new] = self.u_extra
+        phi_new = new.efg.shape_rows(points)[0].tocsc()
+        coupling = phi_new[:, inserted].toarray()
+        u_extra[inserted] = np.linalg.solve(coupling, v_points - phi_new[:, old_to_new] @ self.u_extra)
+        previous = self._previous
+        if previous is not None:
+            # AB2 history of a new node: the mean of its segment ends' (bounded; the
+            # previous field's parameters are not stored).
+            v_prev, rate_fe_prev, rate_custom_prev, dt_prev = previous
+            ends = nfe + efg_old.global_to_local[segments]
+            v_new = np.zeros((new.n_local, 2))
+            v_new[view_map] = v_prev
+            v_new[inserted_view] = 0.5 * (v_prev[ends[:, 0]] + v_prev[ends[:, 1]])
+            previous = (v_new, rate_fe_prev, rate_custom_prev, dt_prev)
+        rates = (self.effective_rate, self.custom_rate)
+        u_fe = self.u.x.array.copy() if self.u is not None else None
+        contact_old = self.contact
+        self._setup_discretization(new, self.effective_strain, self.custom_strain, u_fe, u_extra)
+        self.effective_rate, self.custom_rate = rates
+        self._previous = previous
+        self.contact = self._new_contact(contact_old.dies, contact_old.planes)
+        for k in range(len(contact_old.dies)):
+            self.contact.die_active[k][view_map] = contact_old.die_active[k]
+            self.contact.die_active[k][inserted_view] = contact_die == k
+            self.contact.die_multiplier[k][view_map] = contact_old.die_multiplier[k]
+        for p in range(len(contact_old.planes)):
+            joins = self.contact.plane_nodes[p][inserted_view]
+            self.contact.plane_nodes[p][:] = False
+            self.contact.plane_nodes[p][view_map] = contact_old.plane_nodes[p]
+            self.contact.plane_nodes[p][inserted_view] = joins
+            self.contact.plane_multiplier[p][view_map] = contact_old.plane_multiplier[p]
+        self.contact.update_normals(new.coordinates())
+        self.prepare_step_state()
+        event = {"stroke_mm": self.stroke(), "nodes_inserted": int(len(segments)), "efg_nodes": new.n_efg}
+        self.refinements.append(event)
+        self.refinement_maps = maps
+        self._splits = np.vstack([maps["old_to_new"][self._splits],
+                                  np.column_stack([maps["old_to_new"][segments], maps["inserted"]])])
         return event
 
     # -- state -------------------------------------------------------------------

@@ -58,6 +58,23 @@ def test_forging_adaptive_converts_both_fillets():
     left, right = sorted(first["boxes"])
     assert left[2] < 20.0 < right[0]
     assert abs(summary["volume_change"]) <= 1e-2
+    # Boundary node refinement (on by default): every inserted node is in the EFG count.
+    refinements = summary["refinements"]
+    last = summary["conversions"][-1]
+    inserted = sum(e["nodes_inserted"] for e in refinements if e["stroke_mm"] >= last["stroke_mm"])
+    assert inserted > 0
+    assert summary["n_efg_nodes"] == last["efg_nodes"] + inserted
+    assert all(max(e["by_interference"], e["by_length"]) <= e["nodes_inserted"]
+               <= e["by_interference"] + e["by_length"] for e in refinements)
+
+
+def test_scene_refinement_switches():
+    args = demo_forging.parse_args(["--no-refine"])
+    assert args.refinement is None
+    args = demo_forging.parse_args(["--refine-interference", "0.1", "--refine-length", "inf"])
+    assert args.refinement.max_interference == 0.1 and args.refinement.max_length_ratio == float("inf")
+    with pytest.raises(SystemExit):
+        demo_forging.parse_args(["--refine-length", "0"])
 
 
 def test_scene_rejects_bad_method(capsys):
