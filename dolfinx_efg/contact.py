@@ -341,6 +341,7 @@ class ContactManager:
             r = reactions[k] if isinstance(reactions, list) else reactions
             pressure = np.einsum("ij,ij->i", r[idx], self.die_normal[k][idx])
             scale = np.max(np.abs(pressure)) if pressure.size else 0.0
+            pressure = self._meshless_pressure(k, idx, pressure)
             tensile = idx[pressure < -1e-6 * scale]
             self.die_active[k][tensile] = False
             self.die_multiplier[k][tensile] = 0.0
@@ -350,6 +351,41 @@ class ContactManager:
         if released:
             self.refresh_active_ghosts()
         return released
+
+    def _meshless_pressure(self, k, idx, pressure):
+        """Contact forces of meshless nodes seen through their boundary-averaged rows.
+
+        Each meshless node's constraint acts on a boundary average of the MLS
+        field; neighbouring rows overlap strongly (more so after boundary
+        refinement), so the split of the contact force between neighbours is
+        ill-determined and can alternate in sign while the force on the field
+        is compressive everywhere (measured: +-250 N/mm around a mean of 60 on
+        a refined face). What the field feels is ``f = G^T p`` (G the rows);
+        the node's force for the release test is its row's weighted mean of
+        ``f``, normalised, ``(G f)_I / (G G^T 1)_I``: unchanged for FE nodes
+        (one block, weight 1) and constant pressures, free of the alternating
+        part. Computed from replicated meshless data: the same on every rank.
+        """
+        disc = self.fe_mesh
+        blocks, weights = getattr(disc, "contact_blocks", None), getattr(disc, "contact_weights", None)
+        if blocks is None or blocks.shape[1] == 1:
+            return pressure
+        nfe = disc.n_fe_local
+        full = np.zeros(disc.n_local)
+        full[idx] = pressure
+        full = disc.owner_values(full)
+        nodes = nfe + np.flatnonzero(self.die_active[k][nfe:])
+        if nodes.size == 0:
+            return pressure
+        B, W = blocks[nodes], weights[nodes]
+        field_force = np.zeros(disc.n_local)
+        coverage = np.zeros(disc.n_local)
+        np.add.at(field_force, B.ravel(), (W * full[nodes, None]).ravel())
+        np.add.at(coverage, B.ravel(), W.ravel())
+        numerator = np.einsum("nk,nk->n", W, field_force[B])
+        denominator = np.einsum("nk,nk->n", W, coverage[B])
+        full[nodes] = numerator / np.where(denominator != 0.0, denominator, 1.0)
+        return full[idx]
 
     def die_forces(self, reactions) -> list:
         """Total force (2-vector) of each die on the billet, summed over ranks.
