@@ -92,6 +92,11 @@ class RigidPlasticForms:
         self.residual = [compile(residual_plastic), compile(residual_volume)]
         self.jacobian = [compile(ufl.derivative(residual_plastic, u, du)),
                          compile(ufl.derivative(residual_volume, u, du))]
+        # Direct (Picard) tangent: d psi / d rate2 frozen at u (the secant viscosity), only
+        # the bilinear part of rate2; SPD. The solver uses it after a damped Newton step.
+        d_psi = 0.5 * h * regularised2 ** ((m - 1.0) / 2.0)
+        rate2_bilinear = ufl.derivative(ufl.derivative(rate2, u, v), u, du)
+        self.secant = [compile(d_psi * rate2_bilinear * weight * dx_plastic), self.jacobian[1]]
         self.rate_expression = dolfinx.fem.Expression(ufl.sqrt(rate2), self.quadrature_points())
 
     def kinematics(self, u):

@@ -204,7 +204,7 @@ class RigidPlasticKernel:
         return B.reshape(shape[:-1] + (self.n_strain, 2 * k))
 
     def evaluate(self, data: ShapeData, u_blocks: np.ndarray, hardening: np.ndarray,
-                 limiting_rate: float, penalty: float, need_vector=True, need_matrix=True):
+                 limiting_rate: float, penalty: float, need_vector=True, need_matrix=True, secant=False):
         """Integrate the functional over the cells of ``data``.
 
         Args:
@@ -214,6 +214,8 @@ class RigidPlasticKernel:
             limiting_rate: rate_0 (1/s).
             penalty: alpha (MPa s).
             need_vector, need_matrix: what to compute.
+            secant: the direct (Picard) tangent instead of Newton's: the term of
+                d2 psi / d rate2^2 (the rate direction) is left out.
 
         Returns:
             (energy on these cells (N mm/s per mm, or N mm/s), residual (nc, 2k)
@@ -247,7 +249,8 @@ class RigidPlasticKernel:
             nc, nq, ns, nd = B.shape
             scaled = (B * coef1[:, :, None, None]).reshape(nc, nq * ns, nd)
             tangent = np.matmul(B.reshape(nc, nq * ns, nd).transpose(0, 2, 1), scaled)
-            tangent += np.matmul((Bte * coef2[:, :, None]).transpose(0, 2, 1), Bte)
+            if not secant:
+                tangent += np.matmul((Bte * coef2[:, :, None]).transpose(0, 2, 1), Bte)
             tangent += (penalty * data.weight0)[:, None, None] * q0[:, :, None] * q0[:, None, :]
         return energy, residual, tangent, np.sqrt(rate2)
 

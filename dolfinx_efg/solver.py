@@ -13,9 +13,28 @@ fixed configuration, then moves the nodes (updated Lagrangian, paper section
 * **Newton** (eq. 18) on the energy-rate functional, with a backtracking
   (Armijo) line search on the functional itself, which is convex at a fixed
   state, so every damped step decreases it. Converged when the velocity
-  correction, the residual and the contact constraint are all small.
+  correction, the residual and the contact constraint are all small; the
+  residual test has a round-off floor ``eps ||K||_inf ||u||_inf sqrt(N)``
+  (the error of evaluating the residual in double precision), which only
+  matters for large penalties (>= 1e8: the residual of a converged velocity
+  stagnates there, 6x above the relative tolerance, measured).
   The first step starts from rest: the first iteration is then a linear-viscous
   (Stokes) solve, which is the initial velocity guess.
+  After a damped step (line-search factor < 1) the next iteration is a direct
+  (Picard) one: the plastic tangent keeps only its secant part ``(sigma /
+  rate) K_0`` (dropping the rate-direction term, which is nearly singular
+  for a rate-independent material, so Newton overshoots where cells turn
+  rigid or plastic). The secant model majorises the plastic functional
+  (m <= 1), so its step is a safe descent direction; full Newton steps
+  return near the solution (DEFORM and Kobayashi-Oh-Altan alternate the two
+  likewise). Measured: the first upsetting step at m = 0.3 took 15 instead of
+  24 iterations; forging with penalty 1e2 and n = 0.5 converge (failed).
+* **Limiting-rate continuation**: when Newton fails at a ratio below
+  ``continuation_ratio`` (1e-2), the solve restarts from the same guess
+  through solves at ``continuation_ratio``, 10x smaller, ..., the target,
+  each starting from the last, before the step is cut back: the functional
+  approaches the non-smooth ``sigma |rate|`` there. Measured: plane-strain
+  upsetting with ratio 1e-5 and n = 0.5 failed without it.
 * **Step cut-back**: a Newton failure (no convergence, a non-finite value or a
   singular tangent) restores the step's start and halves the step, up to
   ``max_cutbacks`` times, then raises :class:`NewtonDivergedError`.
@@ -87,15 +106,27 @@ class SolverSettings:
     time_integration: str = "ab2"
     linear_solver: str = "auto"
     contact_tolerance: float = 1e-4
+    #: Limiting-rate ratios below this are reached by continuation (see :meth:`RigidPlasticSolver.newton`).
+    continuation_ratio: float = 1e-2
 
     def __post_init__(self):
         positive = ("penalty", "limiting_rate_ratio", "contact_penalty", "friction_velocity_ratio",
                     "velocity_tolerance", "residual_tolerance", "constraint_tolerance",
-                    "contact_tolerance")
+                    "contact_tolerance", "continuation_ratio")
         for name in positive:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0.0:
                 raise ValueError(f"solver setting {name} must be a finite number > 0, got {value!r}")
+        # Ranges where the answer means something (stability sweep, benchmarks/stability_sweep.py).
+        # Penalty: the volume loss is ~1/penalty per unit strain (4 % at penalty 1 and 10 %
+        # reduction); above 1e10 round-off spoils the load (1 % at 1e12) and Newton fails (1e14).
+        # Limiting rate and friction velocity: regularisations, small against the mean rate and
+        # the die speed (ratio 1 lowers the upsetting load at 10 % reduction by 20 % and 3.6 %).
+        ranges = {"penalty": (1e2, 1e10), "limiting_rate_ratio": (0.0, 0.1), "friction_velocity_ratio": (0.0, 0.1)}
+        for name, (low, high) in ranges.items():
+            value = getattr(self, name)
+            if not low <= value <= high:
+                raise ValueError(f"solver setting {name} must be in [{low:g}, {high:g}], got {value!r}")
         if self.max_iterations < 1 or self.max_cutbacks < 0:
             raise ValueError("max_iterations must be >= 1 and max_cutbacks >= 0")
         if self.time_integration not in ("ab2", "euler"):
@@ -441,14 +472,14 @@ class RigidPlasticSolver:
         sums = disc.sum_to_owners(sums)
         return sums[:, 0] / np.maximum(sums[:, 1], 1.0)
 
-    def _custom_terms(self, u_blocks, need_vector=True, need_matrix=True):
+    def _custom_terms(self, u_blocks, need_vector=True, need_matrix=True, secant=False):
         """Kernel energy and (blocks, residual) / (blocks, tangent) lists of the custom cells."""
         start = time.perf_counter()
         energy, residuals, tangents, rates = 0.0, [], [], []
         for part, hardening in zip(self.disc.parts, self.custom_hardening):
             data = part["data"]
             e, r, t, rate = self.kernel.evaluate(data, u_blocks, hardening, self.limiting_rate, self.alpha,
-                                                 need_vector, need_matrix)
+                                                 need_vector, need_matrix, secant)
             energy += e
             rates.append(rate)
             if need_vector:
@@ -479,7 +510,7 @@ class RigidPlasticSolver:
         contact_energy, _, _ = self.contact.contributions(u_nodes, need_matrix=False)
         return self.comm.allreduce(local + contact_energy, op=MPI.SUM)
 
-    def _assemble_residual(self):
+    def _assemble_residual(self, secant=False):
         """Internal force (DOLFINx forms + custom kernels) plus contact/friction into ``self.b``.
 
         Returns the custom and contact tangent blocks at the same velocity,
@@ -489,7 +520,7 @@ class RigidPlasticSolver:
         u_blocks = self._u_blocks()
         custom_tangents, residuals = [], []
         if self.disc.has_custom:
-            _, residuals, custom_tangents, _ = self._custom_terms(u_blocks)
+            _, residuals, custom_tangents, _ = self._custom_terms(u_blocks, secant=secant)
         self.system.assemble_vector(self.b, self.fe_forms[1], residuals)
         self.internal_norm = self.b.norm()
         _, residuals, tangents = self.contact.contributions(self._u_contact(u_blocks))
@@ -500,9 +531,10 @@ class RigidPlasticSolver:
         self._timers["assembly"] += time.perf_counter() - start
         return custom_tangents + tangents
 
-    def _assemble_matrix(self, tangents):
+    def _assemble_matrix(self, tangents, secant=False):
         start = time.perf_counter()
-        self.system.assemble_matrix(self.A, self.fe_forms[2], tangents)
+        forms = self.forms.secant if secant and self.forms is not None else self.fe_forms[2]
+        self.system.assemble_matrix(self.A, forms, tangents)
         self._timers["assembly"] += time.perf_counter() - start
 
     def residual_and_tangent(self):
@@ -541,20 +573,58 @@ class RigidPlasticSolver:
 
     # -- Newton ------------------------------------------------------------------
     def newton(self):
-        """Solve eq. 18 at the current configuration; returns (iterations, die node forces)."""
+        """Solve eq. 18 at the current configuration; returns (iterations, die node forces).
+
+        If Newton fails at a limiting rate below ``continuation_ratio *
+        rate_ref``, the solve restarts from the same guess by continuation:
+        solves at rate_0 = ``continuation_ratio * rate_ref``, then 10 x
+        smaller each time down to the target, each from the last velocity
+        (iterations of all attempts are counted). Only then does the step cut
+        back.
+        """
+        target = self.limiting_rate
+        start = self.settings.continuation_ratio * self.reference_rate
+        if start <= target * (1.0 + 1e-9):
+            return self._newton_solve()
+        u_start, contact_start = self.get_velocity(), self.contact.state()
+        try:
+            return self._newton_solve()
+        except _StepFailed:
+            self.set_velocity(u_start)
+            self.contact.restore(contact_start)
+        total = self.settings.max_iterations
+        try:
+            while start > target * (1.0 + 1e-9):
+                self._set_limiting_rate(start)
+                total += self._newton_solve()[0]
+                start /= 10.0
+        finally:
+            self._set_limiting_rate(target)
+        iterations, reactions = self._newton_solve()
+        return total + iterations, reactions
+
+    def _set_limiting_rate(self, rate):
+        self.limiting_rate = rate
+        if self.forms is not None:
+            self.forms.limiting_rate.value = rate
+
+    def _newton_solve(self):
         s = self.settings
         speed = np.linalg.norm(self.reference_die.velocity)
         self.contact.prepare(self.disc.coordinates())
         correction = np.inf
+        residual_floor = 0.0
+        damped = False
         for iteration in range(1, s.max_iterations + 1):
-            tangents = self._assemble_residual()
+            tangents = self._assemble_residual(secant=damped)
             residual_norm = self.b.norm()
             if not np.isfinite(residual_norm):
                 raise _StepFailed("non-finite residual")
             u_nodes = self._u_contact()
             violation = self.contact.constraint_violation(u_nodes)
             converged = (correction <= s.velocity_tolerance * speed
-                         and residual_norm <= s.residual_tolerance * max(self.internal_norm, 1e-300)
+                         and residual_norm <= max(s.residual_tolerance * max(self.internal_norm, 1e-300),
+                                                  residual_floor)
                          and violation <= s.constraint_tolerance * speed)
             if converged:
                 reactions = self.contact.die_node_forces(u_nodes)
@@ -563,7 +633,8 @@ class RigidPlasticSolver:
                     correction = np.inf
                     continue
                 return iteration - 1, reactions
-            self._assemble_matrix(tangents)
+            self._assemble_matrix(tangents, secant=damped)
+            residual_floor = self._residual_round_off()
             self.b.scale(-1.0)
             start = time.perf_counter()
             self.ksp.setOperators(self.A)
@@ -574,12 +645,23 @@ class RigidPlasticSolver:
                 raise _StepFailed(f"linear solve failed (PETSc reason {reason}): singular tangent; "
                                   "is the billet held by dies or symmetry planes?")
             step = self._line_search()
+            damped = step < 1.0          # next iteration: direct (Picard), see the module doc
             correction = step * self.du.norm(PETSc.NormType.NORM_INFINITY)
             if not np.isfinite(correction):
                 raise _StepFailed("non-finite velocity correction")
             self.contact.update_multipliers(self._u_contact())
         raise _StepFailed(f"no convergence in {s.max_iterations} iterations "
                           f"(residual {residual_norm:.3e}, correction {correction:.3e} mm/s)")
+
+    def _residual_round_off(self):
+        """Round-off level of the residual norm: eps ||K||_inf ||u||_inf sqrt(N).
+
+        Each residual entry sums terms up to ``||K||_inf ||u||_inf`` (the
+        penalty and contact rows dominate), so double precision cannot make it
+        smaller than ~eps times that; the 2-norm over N entries adds sqrt(N).
+        """
+        u_max = self.comm.allreduce(float(np.max(np.abs(self.get_velocity()), initial=0.0)), op=MPI.MAX)
+        return np.finfo(float).eps * self.A.norm(PETSc.NormType.NORM_INFINITY) * u_max * np.sqrt(self.b.getSize())
 
     def _line_search(self):
         """Backtracking on the energy-rate functional; applies s * du to u, returns s.
