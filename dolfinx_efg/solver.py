@@ -612,8 +612,12 @@ class RigidPlasticSolver:
         # The first step has no previous rate to refer to: explicit there.
         if dt is None or not self.settings.implicit_hardening or not self.history:
             return h, None
+        # Secant over at least the mean rate's increment: at a point that was rigid
+        # (rate_prev ~ rate_0) the tangent slope at a small strain (n h / eps) would
+        # overstate the hardening of a step that sets it flowing many times over.
+        span = np.maximum(previous_rate, self.reference_rate)
+        b = (self.material.hardening(strain + dt * span) - h) / span
         rate = np.maximum(previous_rate, self.limiting_rate)
-        b = (self.material.hardening(strain + dt * rate) - h) / rate
         b = np.clip(b, 0.0, 0.5 * h / rate)
         return h - b * rate, b
 
