@@ -1,13 +1,14 @@
 # dolfinx_efg: two commands do all the set-up on a fresh Debian 12 machine (as root).
 #   make demo   install what is missing, run the adaptive forging scene, results under results/forging
 #   make test   install what is missing, run pytest serially and under mpirun -n 2
+#   make docs   run every benchmark (about 30 min) and regenerate docs/benchmarks.md
 VENV    := .venv
 PYTHON  := $(VENV)/bin/python
 MPIRUN  := mpirun --allow-run-as-root --oversubscribe -n 2
 PYTEST  := -m pytest -q tests
 export OMPI_MCA_rmaps_base_oversubscribe := 1
 
-.PHONY: setup demo test test-serial test-mpi clean
+.PHONY: setup demo docs test test-serial test-mpi clean
 
 setup:
 	@sh .ci/install-debian-packages
@@ -17,6 +18,9 @@ setup:
 
 demo: setup
 	@$(PYTHON) demos/demo_forging.py --method adaptive --out results/forging
+
+docs: setup
+	@$(PYTHON) benchmarks/make_docs.py --out docs
 
 test: setup test-serial test-mpi
 

@@ -587,7 +587,8 @@ class Discretization:
         """Block lists the current shape data and node rows use (for the pattern check)."""
         lists = []
         if not nodes_only:
-            lists = [p["data"].blocks for p in self.parts]
+            # Chunks carry each cell's blocks without the padding (fewer pairs to check).
+            lists = [chunk.blocks for p in self.parts for _, chunk in p["data"].chunks()]
         owned_ex = np.flatnonzero(self.owned[self.n_fe_local:]) + self.n_fe_local
         lists.append(self.contact_blocks[owned_ex])
         if np.any(self.dead):

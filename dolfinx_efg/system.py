@@ -234,10 +234,11 @@ class CoupledSystem:
             k = blocks.shape[1]
             rows.append(np.repeat(blocks, k, axis=1).ravel())
             cols.append(np.tile(blocks, (1, k)).ravel())
-        r, c = np.concatenate(rows), np.concatenate(cols)
-        m = scipy.sparse.csr_matrix((np.ones(r.size, bool), (r, c)), shape=(self.n_local, self.n_local))
-        m.sum_duplicates()
-        return m
+        # Distinct pairs first (element lists repeat most pairs many times): one sort of
+        # int64 keys is cheaper than scipy's duplicate summation.
+        keys = np.unique(np.concatenate(rows) * self.n_local + np.concatenate(cols))
+        r, c = keys // self.n_local, keys % self.n_local
+        return scipy.sparse.csr_matrix((np.ones(r.size, bool), (r, c)), shape=(self.n_local, self.n_local))
 
     def covers(self, block_lists) -> bool:
         """True on all ranks if every coupling in ``block_lists`` was declared (collective).

@@ -118,3 +118,46 @@ def test_pareto_front_keeps_only_undominated_rows():
         {"method": "e", "wall_time_s": 0.1, "error": float("nan")}, {"method": "f", "wall_time_s": 2.0, "error": 5e-3},
         {"method": "g", "wall_time_s": 9.0, "error": 0.9995e-3}])     # 0.05 % more accurate than b: a tie
     assert [r["method"] for r in front] == ["a", "b"]
+
+
+def test_docs_page_reads_targets_from_the_benchmark_files(tmp_path_factory):
+    # The page generator on benchmark files of known content: each target's "met" follows
+    # the numbers, failed runs are listed, tables carry the values. (Running every
+    # benchmark is `make docs`; each script has its own test above.)
+    if MPI.COMM_WORLD.rank != 0:
+        return
+    make_docs = load("make_docs")
+    out = str(tmp_path_factory.mktemp("docs"))
+    base = os.path.join(out, "benchmarks")
+    files = {
+        "overhead_pure_fe": {"ratio": 1.07, "plain_wall_s": 0.2, "plugin_wall_s": 0.214, "plain_newton_iterations": 70,
+                             "plugin_newton_iterations": 70, "plain_ms_per_iteration": 2.9,
+                             "plugin_ms_per_iteration": 3.1, "load_max_relative_difference": 1e-8,
+                             "plain_load_error_vs_exact": 6e-4, "plugin_load_error_vs_exact": 6e-4},
+        "cost_vs_efg": {scene: {"efg_wall_s": wall * ratio, "adaptive_wall_s": wall, "ratio": ratio,
+                                "paper_ratio": paper,
+                                "efg": {"assembly_ms_per_iteration": 50.0, "solve_ms_per_iteration": 20.0,
+                                        "final_stroke_mm": stroke},
+                                "adaptive": {"assembly_ms_per_iteration": 9.0, "solve_ms_per_iteration": 4.0,
+                                             "conversions": 3, "final_stroke_mm": stroke, "stopped_by": None}}
+                        for scene, wall, ratio, paper, stroke in (("forging", 12.0, 4.2, 3.11, 13.72),
+                                                                  ("extrusion", 4.0, 5.0, 6.48, 2.84))},
+    }
+    runs = {}
+    for name in ("overhead_pure_fe", "cost_vs_efg", "stability_sweep"):
+        os.makedirs(os.path.join(base, name))
+        if name in files:
+            with open(os.path.join(base, name, f"{name}.json"), "w") as f:
+                json.dump(files[name], f)
+        runs[name] = (["python", f"benchmarks/{name}.py"], 1.0, 0 if name in files else 1, os.path.join(base, name))
+    path, results = make_docs.write_page(out, runs, False, (0.5, 0.5, 0.5))
+    text = open(path).read()
+    rows = {line.split("|")[1].strip(): line.split("|")[4].strip() for line in text.splitlines()
+            if line.startswith("| ") and line.count("|") == 5 and "target" not in line}
+    assert rows["plugin `fe` / plain DOLFINx wall time"] == "yes"            # 1.07 <= 1.10
+    assert rows["forging: efg / adaptive wall time"] == "yes"                # 4.2 >= 3.1
+    assert rows["extrusion: efg / adaptive wall time"] == "no"               # 5.0 < 6.5
+    assert rows["forging adaptive, full stroke, one core"] == "no"           # 12 s > 10 s
+    assert rows["extrusion adaptive, full stroke, one core"] == "yes"        # 4 s <= 5 s
+    assert "stability_sweep" in text.split("## Failed runs")[1]
+    assert "| forging | 50.4 | 12.0 | 4.2 | 3.1 |" in text
