@@ -43,9 +43,15 @@ def test_cost_vs_efg_writes_its_report(tmp_path_factory):
     assert r["ratio"] == r["efg_wall_s"] / r["adaptive_wall_s"] and r["ratio"] > 1.0
     assert r["efg"]["final_stroke_mm"] == r["adaptive"]["final_stroke_mm"] == 0.18
     assert r["paper_ratio"] == 1059.8 / 163.6
+    # The curves agree: adaptive converts nothing in the first 0.18 mm, so it is the fe run
+    # (to round-off), and full EFG is within a few per cent of it.
+    assert r["adaptive"]["conversions"] == 0 and r["adaptive_vs_fe_max_difference"] < 1e-8
+    assert 0.0 < r["adaptive_vs_efg_max_difference"] < 0.05
     if MPI.COMM_WORLD.rank == 0:
         with open(os.path.join(out, "cost_vs_efg.json")) as f:
             assert set(json.load(f)) == {"extrusion"}
+        table = open(os.path.join(out, "cost_vs_efg.md")).read()
+        assert "| extrusion |" in table and f"{r['ratio']:.1f}" in table
 
 
 def shared_tmp(tmp_path_factory, name):
