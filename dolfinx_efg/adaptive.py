@@ -41,16 +41,41 @@ class AdaptiveConversion:
         fe = solver.disc.fe
         x = fe.coordinates()
         edges = fe.boundary_edges
+        # Edges are named by the global ids of the *initial* mesh's nodes: every
+        # conversion rebuilds the DOLFINx mesh and renumbers its dofs (differently on
+        # different rank counts), so the current global ids would look up the wrong
+        # original length, or none, and the interference test would then depend on
+        # the partition. The ids are carried through each event (_follow_conversion).
+        self._fe_origin = self._global_ids(fe)
+        self._efg_origin = np.zeros(0, np.int64)
         self._edge_key = self._keys(fe, edges)
         self._original_length = dict(zip(self._edge_key, np.linalg.norm(x[edges[:, 1]] - x[edges[:, 0]], axis=1)))
         self.events = []
         self.pending = None
 
     @staticmethod
-    def _keys(fe, edges):
-        gid = fe.V.dofmap.index_map.local_to_global(np.arange(fe.n_local, dtype=np.int32)).astype(np.int64)
-        a, b = gid[edges[:, 0]], gid[edges[:, 1]]
+    def _global_ids(fe):
+        return fe.V.dofmap.index_map.local_to_global(np.arange(fe.n_local, dtype=np.int32)).astype(np.int64)
+
+    def _keys(self, fe, edges):
+        a, b = self._fe_origin[edges[:, 0]], self._fe_origin[edges[:, 1]]
         return list(zip(np.minimum(a, b).tolist(), np.maximum(a, b).tolist()))
+
+    def _follow_conversion(self, old, new, maps):
+        """Initial-mesh node ids of the new DOLFINx and EFG nodes (collective).
+
+        Through the union ids of :meth:`Discretization.grow`: old FE node g is union
+        id g, old EFG node j union id ``n_fe_global + j``; the owners fill a global
+        table, reduced over ranks (each entry has one owner, so MAX is exact).
+        """
+        n_fe_global = maps["n_fe_global"]
+        union = np.full(n_fe_global + old.n_efg, -1, np.int64)
+        n_owned = old.fe.n_owned
+        union[self._global_ids(old.fe)[:n_owned]] = self._fe_origin[:n_owned]
+        union[n_fe_global:] = self._efg_origin
+        self.solver.comm.Allreduce(MPI.IN_PLACE, union, op=MPI.MAX)
+        self._efg_origin = union[maps["union_efg"]]
+        self._fe_origin = union[maps["new_uid"][: new.n_fe_local]] if new.has_fe else np.zeros(0, np.int64)
 
     def _interference(self, fe, x, cells):
         """Per-cell die interference of boundary edges whose two nodes touch a die."""
@@ -95,7 +120,9 @@ class AdaptiveConversion:
         n = len(corners) // 4
         boxes = bounding_boxes(corners, np.ones(n, bool), np.arange(4 * n).reshape(n, 4))
         converting = cells_in_boxes(x, owned_cells, boxes)
+        old = solver.disc
         event = solver.convert(converting, self.alpha_scale, self.quadrature_degree)
+        self._follow_conversion(old, solver.disc, solver.conversion_maps)
         event["distorted_cells"] = count
         event["boxes"] = [list(map(float, b)) for b in boxes]
         self.events.append(event)

@@ -89,6 +89,11 @@ class ContactManager:
         self.tolerance = float(tolerance)
         n = fe_mesh.n_local
         self.owned = np.asarray(fe_mesh.owned, dtype=bool)
+        # Boundary nodes as any rank sees them: boundary edges are local (a rank sees
+        # the exterior facets of its own and ghost cells; after a conversion it can
+        # even hold ghost nodes no local cell uses), but the owner decides a node's
+        # contact (capture, release) for every rank.
+        self.boundary_nodes = fe_mesh.sum_to_owners(np.asarray(fe_mesh.boundary_nodes, dtype=float)) > 0.0
         x = fe_mesh.coordinates()
         self.die_active = [np.zeros(n, bool) for _ in self.dies]
         self.die_normal = [np.zeros((n, 2)) for _ in self.dies]
@@ -128,7 +133,7 @@ class ContactManager:
 
         Returns the corrected coordinates and updates die normals of active nodes.
         """
-        boundary = self.fe_mesh.boundary_nodes
+        boundary = self.boundary_nodes
         x = x.copy()
         for k, die in enumerate(self.dies):
             active = self.die_active[k]

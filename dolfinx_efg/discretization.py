@@ -239,12 +239,14 @@ class Discretization:
         sub, cell_map, _, geom_map = dolfinx.mesh.create_submesh(fe.mesh, 2, local_retained)
         sub_fe = FEMesh(sub)
         parent_dof_of_geom = np.full(len(fe.mesh.geometry.x), -1, np.int64)
-        parent_dof_of_geom[fe.dof_to_geom] = np.arange(fe.n_local)
+        parent_dof_of_geom[fe.dof_to_geom[~fe.isolated]] = np.flatnonzero(~fe.isolated)
         old_dof = parent_dof_of_geom[np.asarray(geom_map)[sub_fe.dof_to_geom]]
+        old_dof[sub_fe.isolated] = 0      # no local cell: the id comes from the other ranks below
         if np.any(old_dof < 0):
             raise RuntimeError("conversion: a vertex of the rebuilt mesh has no dof in the old mesh "
                                "(DOLFINx submesh geometry map); please report with the rank count")
-        sub_uid = old_uid[old_dof]
+        # Ghost vertices no local cell uses (FEMesh.isolated): ids from the ranks whose cells do.
+        sub_uid = np.rint(sub_fe.from_cells(old_uid[old_dof].astype(np.float64))).astype(np.int64)
         dead_twin = new_id[sub_uid]
         cell_map = np.asarray(cell_map, np.int32)[: sub_fe.n_cells_local]
         old_type = maps["old_cell_type"][cell_map[: sub_fe.n_cells_owned]]

@@ -46,7 +46,18 @@ class FEMesh:
         geom_nodes = mesh.geometry.dofmap.array.reshape(-1, 4)[: self.n_cells_local]
         mesh.topology.create_connectivity(tdim, 0)
         cell_vertices = mesh.topology.connectivity(tdim, 0).array.reshape(-1, 4)[: self.n_cells_local]
-        self.dof_to_geom = np.empty(self.n_local, dtype=np.int32)
+        #: (n_local,) bool: dofs no local cell uses. ``create_submesh`` (used by
+        #: conversions) keeps ghosts of the removed cells' vertices, so a rank can
+        #: hold ghost dofs that none of its cells touch; nothing on this rank links
+        #: them to a geometry node. (Left uninitialised, the map read heap garbage
+        #: there: those nodes got wrong coordinates and ``set_coordinates`` moved an
+        #: unrelated geometry node, so runs depended on the rank count and on what
+        #: ran before in the process, and ranks took different branches: the hang of
+        #: the scene tests under MPI.) Their coordinates are kept in this object,
+        #: taken from the ranks whose cells use them (:meth:`from_cells`).
+        self.isolated = np.ones(self.n_local, dtype=bool)
+        self.isolated[cell_dofs] = False
+        self.dof_to_geom = np.zeros(self.n_local, dtype=np.int32)
         self.dof_to_geom[cell_dofs] = geom_nodes
         n_vertices = mesh.topology.index_map(0).size_local + mesh.topology.index_map(0).num_ghosts
         vertex_to_dof = np.empty(n_vertices, dtype=np.int32)
@@ -65,15 +76,22 @@ class FEMesh:
         self.boundary_nodes = np.zeros(self.n_local, dtype=bool)
         self.boundary_nodes[self.boundary_edges.ravel()] = True
         self._scatter = {}
+        self._isolated_x = np.zeros((int(np.count_nonzero(self.isolated)), 2))
+        self._isolated_x = self.from_cells(self.coordinates())[self.isolated]
 
     # -- coordinates ------------------------------------------------------------
     def coordinates(self) -> np.ndarray:
         """Current node coordinates (n_local, 2), mm (a copy)."""
-        return self.mesh.geometry.x[self.dof_to_geom, :2].copy()
+        x = self.mesh.geometry.x[self.dof_to_geom, :2]      # fancy indexing: a copy
+        x[self.isolated] = self._isolated_x
+        return x
 
     def set_coordinates(self, x: np.ndarray):
         """Move the mesh nodes to ``x`` (n_local, 2), mm (Lagrangian update)."""
-        self.mesh.geometry.x[self.dof_to_geom, :2] = x
+        x = np.asarray(x, dtype=np.float64)
+        in_cells = ~self.isolated
+        self.mesh.geometry.x[self.dof_to_geom[in_cells], :2] = x[in_cells]
+        self._isolated_x = x[self.isolated].copy()
 
     # -- parallel nodal reductions ---------------------------------------------
     def _vector(self, bs):
@@ -93,6 +111,20 @@ class FEMesh:
         vec.scatter_reverse(dolfinx.la.ScatterMode.add)
         vec.scatter_forward()
         return vec.array.reshape(values.shape).copy()
+
+    def from_cells(self, values: np.ndarray) -> np.ndarray:
+        """Values known through local cells; :attr:`isolated` dofs get the others' value.
+
+        ``values`` (n_local, ...) must be right at every dof some local cell uses
+        (copies on different ranks equal); the entries at isolated dofs are
+        ignored and replaced by the mean over the ranks whose cells use the dof
+        (collective).
+        """
+        values = np.asarray(values, dtype=np.float64)
+        used = (~self.isolated).astype(np.float64)
+        total = self.sum_to_owners(values * used.reshape((-1,) + (1,) * (values.ndim - 1)))
+        count = self.sum_to_owners(used).reshape((-1,) + (1,) * (values.ndim - 1))
+        return np.where(self.isolated.reshape(count.shape), total / np.maximum(count, 1.0), values)
 
     def owner_values(self, values: np.ndarray) -> np.ndarray:
         """Overwrite ghost entries with their owners' values (forward scatter)."""

@@ -8,10 +8,7 @@ from mpi4py import MPI
 
 import demo_extrusion
 import demo_forging
-
-# Under mpirun -n 2 the adaptive extrusion run hangs when it follows the benchmark tests in
-# the same process (passes alone): a rank-dependent failure not yet found (issue 5 notes).
-pytestmark = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="scene runs under MPI: open, see issue 5")
+import forming_scene
 
 
 def shared_dir(factory, name):
@@ -64,3 +61,29 @@ def test_scene_rejects_bad_method(capsys):
     with pytest.raises(SystemExit):
         demo_forging.parse_args(["--method", "magic"])
     assert "--method" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("module, stroke", [(demo_extrusion, 0.54), (demo_forging, 1.6)])
+def test_adaptive_scene_same_on_all_ranks_and_alone(module, stroke):
+    """Short adaptive run on COMM_WORLD and on COMM_SELF: same loads (1e-6) and conversion events.
+
+    The strokes take each scene through its first conversion (extrusion: ram fillet at
+    0.27 mm and die fillet at 0.45 mm; forging: both punch fillets at 1.2 mm), where
+    the DOLFINx mesh is rebuilt: what the rebuilt mesh's partition changes (vertex
+    ownership, boundary and contact decisions, edge identities of the interference
+    test) must not change the answer.
+    """
+    runs = []
+    for comm in (MPI.COMM_WORLD, MPI.COMM_SELF):
+        args = module.parse_args(["--method", "adaptive", "--stroke", str(stroke), "--quiet", "--no-output-files"])
+        _, solver = module.build_model(args, comm)
+        summary, strokes, loads = forming_scene.run_scene(module.__name__, args, solver, ())
+        events = [(round(e["stroke_mm"], 9), e["cells_converted"], e["efg_nodes"], e["interface_cells"],
+                   e["background_cells"]) for e in summary["conversions"]]
+        runs.append((strokes, loads, events, summary["stopped_by"]))
+    (s_all, l_all, e_all, stop_all), (s_one, l_one, e_one, stop_one) = runs
+    assert stop_all is None and stop_one is None
+    assert len(e_all) >= 1
+    assert e_all == e_one
+    assert s_all.shape == s_one.shape and np.array_equal(s_all, s_one)
+    assert np.max(np.abs(l_all / l_one - 1.0)) <= 1e-6

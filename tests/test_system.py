@@ -150,3 +150,29 @@ def test_undeclared_coupling_is_an_allocation_error():
         system.add_matrix_entries(A, couplings, spring_matrices(len(couplings)))
         A.assemble()
     assert error.value.ierr == 63
+
+
+def test_fe_mesh_of_a_submesh_knows_ghost_vertices_no_local_cell_uses():
+    """After cells are removed (a conversion), a rank may hold ghost vertices none of its cells use.
+
+    ``create_submesh`` keeps ghosts of the removed cells' vertices; no local cell
+    links their dofs to geometry nodes. Their coordinates must still equal the
+    owner's (they move with the owner's velocity), and moving the nodes must move
+    them and leave every other geometry node alone.
+    """
+    from dolfinx_efg import FEMesh
+    comm = MPI.COMM_WORLD
+    mesh = dolfinx.mesh.create_rectangle(comm, [[0.0, 0.0], [4.0, 3.0]], [8, 6], dolfinx.mesh.CellType.quadrilateral)
+    parent = FEMesh(mesh)
+    centres = parent.coordinates()[parent.cells[: parent.n_cells_owned]].mean(axis=1)
+    keep = np.flatnonzero(np.linalg.norm(centres - [2.0, 1.5], axis=1) > 0.8).astype(np.int32)
+    fe = FEMesh(dolfinx.mesh.create_submesh(mesh, 2, keep)[0])
+    if comm.size > 1:       # the case this test is about occurs on 2 ranks (2 such vertices each)
+        assert comm.allreduce(int(np.count_nonzero(fe.isolated)), op=MPI.SUM) > 0
+    x = fe.coordinates()
+    assert np.all(x >= -1e-12) and np.all(x <= [4.0 + 1e-12, 3.0 + 1e-12])
+    assert np.array_equal(fe.owner_values(x), x)           # ghosts hold their owner's coordinates
+    moved = 1.5 * x + 0.25
+    fe.set_coordinates(moved)
+    assert np.array_equal(fe.coordinates(), moved)
+    assert np.array_equal(fe.owner_values(fe.coordinates()), moved)
