@@ -546,7 +546,15 @@ class RigidPlasticSolver:
         speed = np.linalg.norm(self.reference_die.velocity)
         self.contact.prepare(self.disc.coordinates())
         correction = np.inf
-        for iteration in range(1, s.max_iterations + 1):
+        # The budget of max_iterations counts from the last contact release: a release
+        # changes the problem, and its Newton restarts near the solution of the last
+        # one. (One budget for both made the full-EFG extrusion's first step fail on 2
+        # ranks: its path, ~50 iterations to the first convergence plus ~12 after the
+        # release, flips with round-off of the LU backend (MUMPS or PETSc's), so it
+        # needed 62 iterations there against 47 serially.)
+        iteration, budget_end = 0, s.max_iterations
+        while iteration < budget_end:
+            iteration += 1
             tangents = self._assemble_residual()
             residual_norm = self.b.norm()
             if not np.isfinite(residual_norm):
@@ -561,6 +569,7 @@ class RigidPlasticSolver:
                 if self.contact.release_tensile(reactions):
                     self.contact.prepare(self.disc.coordinates())
                     correction = np.inf
+                    budget_end = iteration + s.max_iterations
                     continue
                 return iteration - 1, reactions
             self._assemble_matrix(tangents)

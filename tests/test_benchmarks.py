@@ -3,7 +3,6 @@ import importlib.util
 import json
 import os
 
-import pytest
 from mpi4py import MPI
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -33,8 +32,6 @@ def test_efg_cost_writes_its_report(tmp_path_factory):
             assert len(json.load(f)) == 4
 
 
-@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="full-EFG extrusion does not converge on 2 ranks "
-                    "(residual stagnates at the first step; serial converges): open in issue 3")
 def test_cost_vs_efg_writes_its_report(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("cost")) if MPI.COMM_WORLD.rank == 0 else None
     out = MPI.COMM_WORLD.bcast(out)
