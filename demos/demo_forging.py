@@ -76,6 +76,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    scene.abort_on_error()
     summary, _, _ = main()
     if MPI.COMM_WORLD.rank == 0:
         print({k: summary[k] for k in ("final_stroke_mm", "stopped_by", "steps", "newton_iterations",

@@ -165,5 +165,19 @@ def make_discretization(args, fe_mesh):
     return fe_mesh
 
 
+def abort_on_error():
+    """Under MPI, an uncaught exception on one rank aborts the job (the others would wait in a collective)."""
+    if MPI.COMM_WORLD.size == 1:
+        return
+    previous = sys.excepthook
+
+    def hook(kind, value, traceback):
+        previous(kind, value, traceback)
+        sys.stderr.flush()
+        MPI.COMM_WORLD.Abort(1)
+
+    sys.excepthook = hook
+
+
 def new_parser(description):
     return argparse.ArgumentParser(description=description)

@@ -492,7 +492,7 @@ class Discretization:
         x, det, _ = efg.cell_geometry()
         rows = efg.shape_rows(x.reshape(-1, 2), radius_factor)
         if nc == 0:
-            return _empty_part(nq)
+            return _empty_part(nq, "efg")
         rows = tuple(scipy.sparse.csr_matrix((r.data, blocks_of_col[r.indices], r.indptr),
                                              shape=(r.shape[0], self.n_local)) for r in rows)
         n_per_cell = len(efg.cell_points)
@@ -511,7 +511,7 @@ class Discretization:
         x, det, grad_n = kernels.map_to_cells(coords, efg.N, efg.dN)
         rows = efg.shape_rows(x.reshape(-1, 2), radius_factor)
         if len(cells) == 0:
-            return _empty_part(nq)
+            return _empty_part(nq, "interface")
         on_boundary = vertices >= self.n_fe_local
         N = np.broadcast_to(efg.N, (len(cells),) + efg.N.shape)
         rows = interface_shape_rows(N, grad_n, vertices, on_boundary, *rows, blocks_of_col, self.n_local)
@@ -565,8 +565,9 @@ class Discretization:
         return total
 
 
-def _empty_part(nq):
+def _empty_part(nq, name):
+    """A part with no cells on this rank, with the keys of a full one (3 ranks leave one without EFG cells)."""
     z = np.zeros
     data = kernels.ShapeData(z((0, 1), np.int32), z((0, nq, 1)), z((0, nq, 1, 2)), z((0, nq)), z((0, nq)),
                              z((0, 1)), z((0, 1, 2)), z((0,)), z((0,)))
-    return {"data": data, "vertex_nodes": z((0, 4), np.int32), "weights": None}
+    return {"name": name, "data": data, "vertex_nodes": z((0, 4), np.int32), "points": z((0, nq, 2))}
