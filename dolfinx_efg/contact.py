@@ -89,6 +89,11 @@ class ContactManager:
         self.tolerance = float(tolerance)
         n = fe_mesh.n_local
         self.owned = np.asarray(fe_mesh.owned, dtype=bool)
+        # Boundary nodes as any rank sees them: boundary edges are local (a rank sees
+        # the exterior facets of its own and ghost cells; after a conversion it can
+        # even hold ghost nodes no local cell uses), but the owner decides a node's
+        # contact (capture, release) for every rank.
+        self.boundary_nodes = fe_mesh.sum_to_owners(np.asarray(fe_mesh.boundary_nodes, dtype=float)) > 0.0
         x = fe_mesh.coordinates()
         self.die_active = [np.zeros(n, bool) for _ in self.dies]
         self.die_normal = [np.zeros((n, 2)) for _ in self.dies]
@@ -130,7 +135,7 @@ class ContactManager:
 
         Returns the corrected coordinates and updates die normals of active nodes.
         """
-        boundary = self.fe_mesh.boundary_nodes
+        boundary = self.boundary_nodes
         x = x.copy()
         self._sets = None
         for k, die in enumerate(self.dies):
@@ -334,13 +339,14 @@ class ContactManager:
                 (N/mm or N), or a list of such arrays, one per die.
         """
         released = 0
+        comm = self.fe_mesh.comm
         for k in range(len(self.dies)):
             idx = np.flatnonzero(self.die_active[k] & self.owned)
-            if idx.size == 0:
-                continue
             r = reactions[k] if isinstance(reactions, list) else reactions
             pressure = np.einsum("ij,ij->i", r[idx], self.die_normal[k][idx])
-            scale = np.max(np.abs(pressure)) if pressure.size else 0.0
+            # Collective on every rank (also ranks without contact nodes): the threshold
+            # and the meshless pressures are the same whatever the partition.
+            scale = comm.allreduce(float(np.max(np.abs(pressure), initial=0.0)), op=MPI.MAX)
             pressure = self._meshless_pressure(k, idx, pressure)
             tensile = idx[pressure < -1e-6 * scale]
             self.die_active[k][tensile] = False

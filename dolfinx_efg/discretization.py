@@ -239,12 +239,14 @@ class Discretization:
         sub, cell_map, _, geom_map = dolfinx.mesh.create_submesh(fe.mesh, 2, local_retained)
         sub_fe = FEMesh(sub)
         parent_dof_of_geom = np.full(len(fe.mesh.geometry.x), -1, np.int64)
-        parent_dof_of_geom[fe.dof_to_geom] = np.arange(fe.n_local)
+        parent_dof_of_geom[fe.dof_to_geom[~fe.isolated]] = np.flatnonzero(~fe.isolated)
         old_dof = parent_dof_of_geom[np.asarray(geom_map)[sub_fe.dof_to_geom]]
+        old_dof[sub_fe.isolated] = 0      # no local cell: the id comes from the other ranks below
         if np.any(old_dof < 0):
             raise RuntimeError("conversion: a vertex of the rebuilt mesh has no dof in the old mesh "
                                "(DOLFINx submesh geometry map); please report with the rank count")
-        sub_uid = old_uid[old_dof]
+        # Ghost vertices no local cell uses (FEMesh.isolated): ids from the ranks whose cells do.
+        sub_uid = np.rint(sub_fe.from_cells(old_uid[old_dof].astype(np.float64))).astype(np.int64)
         dead_twin = new_id[sub_uid]
         cell_map = np.asarray(cell_map, np.int32)[: sub_fe.n_cells_local]
         old_type = maps["old_cell_type"][cell_map[: sub_fe.n_cells_owned]]
@@ -537,7 +539,7 @@ class Discretization:
         x, det, _ = efg.cell_geometry()
         rows = efg.shape_rows(x.reshape(-1, 2), radius_factor)
         if nc == 0:
-            return _empty_part(nq)
+            return _empty_part(nq, "efg")
         rows = tuple(scipy.sparse.csr_matrix((r.data, blocks_of_col[r.indices], r.indptr),
                                              shape=(r.shape[0], self.n_local)) for r in rows)
         n_per_cell = len(efg.cell_points)
@@ -556,7 +558,7 @@ class Discretization:
         x, det, grad_n = kernels.map_to_cells(coords, efg.N, efg.dN)
         rows = efg.shape_rows(x.reshape(-1, 2), radius_factor)
         if len(cells) == 0:
-            return _empty_part(nq)
+            return _empty_part(nq, "interface")
         on_boundary = vertices >= self.n_fe_local
         N = np.broadcast_to(efg.N, (len(cells),) + efg.N.shape)
         rows = interface_shape_rows(N, grad_n, vertices, on_boundary, *rows, blocks_of_col, self.n_local)
@@ -611,8 +613,9 @@ class Discretization:
         return total
 
 
-def _empty_part(nq):
+def _empty_part(nq, name):
+    """A part with no cells on this rank, with the keys of a full one (3 ranks leave one without EFG cells)."""
     z = np.zeros
     data = kernels.ShapeData(z((0, 1), np.int32), z((0, nq, 1)), z((0, nq, 1, 2)), z((0, nq)), z((0, nq)),
                              z((0, 1)), z((0, 1, 2)), z((0,)), z((0,)))
-    return {"data": data, "vertex_nodes": z((0, 4), np.int32), "weights": None}
+    return {"name": name, "data": data, "vertex_nodes": z((0, 4), np.int32), "points": z((0, nq, 2))}
