@@ -58,12 +58,24 @@ def run_all(out: str, quick: bool, python: str):
             code = subprocess.call(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         runs[name] = (command, time.perf_counter() - start, code, target)
         print(f"{name:18s} exit {code} in {runs[name][1]:7.1f} s", file=sys.stderr)
+    with open(os.path.join(out, "benchmarks", "runs.json"), "w") as f:
+        json.dump({"runs": runs, "load_average": os.getloadavg()}, f, indent=1)
     return runs
 
 
 def _load(path):
     with open(path) as f:
         return json.load(f)
+
+
+def _demoted(line):
+    """A line of a benchmark's own Markdown with its headings two levels down."""
+    line = line.rstrip("\n")
+    return "##" + line if line.startswith("#") else line
+
+
+def _percent(value):
+    return "-" if value is None else f"{100 * value:.1f} %"
 
 
 def _relative(command):
@@ -139,20 +151,22 @@ def write_page(out: str, runs: dict, quick: bool, load_average):
         lines += ["## Error against run time (`error_vs_runtime.py`)", "",
                   "![error against wall time](benchmarks/error_vs_runtime/error_vs_runtime.png)", ""]
         with open(md) as f:
-            lines += [line.rstrip("\n").replace("# ", "### ", 1) if line.startswith("# ") else line.rstrip("\n")
-                      for line in f]
+            lines += [_demoted(line) for line in f]
         lines.append("")
     if "cost_vs_efg" in results:
         lines += ["## Adaptive coupling against full EFG (`cost_vs_efg.py`)", "",
                   "| scene | efg wall (s) | adaptive wall (s) | ratio | paper | efg ms/it (assembly + solve) | "
-                  "adaptive ms/it | adaptive events | reached (mm) |", "|---|---|---|---|---|---|---|---|---|"]
+                  "adaptive ms/it | adaptive events | reached (mm) | load: adaptive vs efg | adaptive vs fe "
+                  "(until fe stops) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for scene, r in results["cost_vs_efg"].items():
             e, a = r["efg"], r["adaptive"]
             lines.append(f"| {scene} | {r['efg_wall_s']:.1f} | {r['adaptive_wall_s']:.1f} | {r['ratio']:.1f} | "
                          f"{r['paper_ratio']:.1f} | {e['assembly_ms_per_iteration']:.1f} + "
                          f"{e['solve_ms_per_iteration']:.1f} | {a['assembly_ms_per_iteration']:.1f} + "
                          f"{a['solve_ms_per_iteration']:.1f} | {a['conversions']} | "
-                         f"{a['final_stroke_mm']:.2f} / {e['final_stroke_mm']:.2f} |")
+                         f"{a['final_stroke_mm']:.2f} / {e['final_stroke_mm']:.2f} | "
+                         f"{_percent(r.get('adaptive_vs_efg_max_difference'))} | "
+                         f"{_percent(r.get('adaptive_vs_fe_max_difference'))} (fe: {r.get('fe_stopped_at_mm', 0):.2f} mm) |")
         lines.append("")
     if "efg_cost" in results:
         lines += ["## Cost of a Newton iteration, FE against EFG (`efg_cost.py`)", "", "```",
@@ -161,8 +175,7 @@ def write_page(out: str, runs: dict, quick: bool, load_average):
     if os.path.exists(md):
         lines += ["## Stability sweep (`stability_sweep.py`)", ""]
         with open(md) as f:
-            lines += [line.rstrip("\n").replace("# ", "### ", 1) if line.startswith("# ") else line.rstrip("\n")
-                      for line in f]
+            lines += [_demoted(line) for line in f]
         lines.append("")
     failed = [name for name, (_, _, code, _) in runs.items() if code != 0]
     if failed:
@@ -178,9 +191,15 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=os.path.join(ROOT, "docs"))
     parser.add_argument("--quick", action="store_true", help="small configurations (tests)")
+    parser.add_argument("--page-only", action="store_true",
+                        help="rewrite the page from the files of the last run (no benchmark runs)")
     args = parser.parse_args(argv)
     load_average = os.getloadavg()
-    runs = run_all(args.out, args.quick, sys.executable)
+    if args.page_only:
+        saved = _load(os.path.join(args.out, "benchmarks", "runs.json"))
+        runs, load_average = {k: tuple(v) for k, v in saved["runs"].items()}, saved["load_average"]
+    else:
+        runs = run_all(args.out, args.quick, sys.executable)
     path, _ = write_page(args.out, runs, args.quick, load_average)
     print(path)
     return 0 if all(code == 0 for _, _, code, _ in runs.values()) else 1

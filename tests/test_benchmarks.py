@@ -166,3 +166,4 @@ def test_docs_page_reads_targets_from_the_benchmark_files(tmp_path_factory):
     assert rows["extrusion adaptive, full stroke, one core"] == "yes"        # 4 s <= 5 s
     assert "stability_sweep" in text.split("## Failed runs")[1]
     assert "| forging | 50.4 | 12.0 | 4.2 | 3.1 |" in text
+    assert "| 13.72 / 13.72 | - | - (fe: 0.00 mm) |" in text     # agreement not in these files
