@@ -48,7 +48,10 @@ def add_common_arguments(parser, stroke, step, friction=0.3):
     parser.add_argument("--refine-length", type=float, default=1.5,
                         help="boundary node refinement: split an EFG boundary segment near a die longer than "
                              "this times the initial boundary edge length (inf: never)")
-    parser.add_argument("--no-refine", action="store_true", help="switch boundary node refinement off")
+    parser.add_argument("--refine", action="store_true",
+                        help="switch boundary node refinement on (off by default: on 2 ranks its runs part "
+                             "from the serial ones after some insertions, open issue)")
+    parser.add_argument("--no-refine", action="store_true", help="boundary node refinement off (the default)")
     parser.add_argument("--no-output-files", action="store_true", help="skip PNGs and the time series")
     parser.add_argument("--quiet", action="store_true")
 
@@ -65,12 +68,14 @@ def check_common_arguments(parser, args):
     except ValueError as error:
         parser.error(f"conversion limits: {error}")
     args.refinement = None
-    if not args.no_refine:
-        try:
-            args.refinement = RefinementCriteria(max_interference=args.refine_interference,
-                                                 max_length_ratio=args.refine_length)
-        except ValueError as error:
-            parser.error(f"refinement limits: {error}")
+    if args.refine and args.no_refine:
+        parser.error("--refine and --no-refine contradict each other")
+    try:      # checked even when refinement is off: a bad limit is a mistake either way
+        criteria = RefinementCriteria(max_interference=args.refine_interference, max_length_ratio=args.refine_length)
+    except ValueError as error:
+        parser.error(f"refinement limits: {error}")
+    if args.refine:
+        args.refinement = criteria
 
 
 def mesh_failure(solver):

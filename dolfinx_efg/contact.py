@@ -46,6 +46,12 @@ from mpi4py import MPI
 
 __all__ = ["SymmetryPlane", "ContactManager"]
 
+#: A contact node is released when the die pulls it with more than this fraction of the
+#: largest contact force of that die. Not 0: a node whose force is tensile at round-off
+#: level would be released or kept depending on the partition (measured: serial and
+#: 2 ranks took different active sets after a refinement in the forging scene, 1e-6).
+RELEASE_THRESHOLD = 1e-3
+
 
 @dataclass
 class SymmetryPlane:
@@ -348,7 +354,7 @@ class ContactManager:
             # and the meshless pressures are the same whatever the partition.
             scale = comm.allreduce(float(np.max(np.abs(pressure), initial=0.0)), op=MPI.MAX)
             pressure = self._meshless_pressure(k, idx, pressure)
-            tensile = idx[pressure < -1e-6 * scale]
+            tensile = idx[pressure < -RELEASE_THRESHOLD * scale]
             self.die_active[k][tensile] = False
             self.die_multiplier[k][tensile] = 0.0
             self._sets = None

@@ -48,14 +48,15 @@ def test_extrusion_fe_stops_when_the_mesh_fails():
 
 
 def test_forging_adaptive_converts_both_fillets():
-    summary, _, _ = demo_forging.main(["--method", "adaptive", "--stroke", "2.0", "--quiet", "--no-output-files"])
+    summary, _, _ = demo_forging.main(["--method", "adaptive", "--stroke", "2.0", "--quiet", "--no-output-files",
+                                       "--refine"])
     assert summary["stopped_by"] is None
     first = summary["conversions"][0]
     assert len(first["boxes"]) == 2                   # two separate regions, one per punch fillet
     left, right = sorted(first["boxes"])
     assert left[2] < 20.0 < right[0]
     assert abs(summary["volume_change"]) <= 1e-2
-    # Boundary node refinement (on by default): every inserted node is in the EFG count.
+    # Boundary node refinement (--refine): every inserted node is in the EFG count.
     refinements = summary["refinements"]
     last = summary["conversions"][-1]
     inserted = sum(e["nodes_inserted"] for e in refinements if e["stroke_mm"] >= last["stroke_mm"])
@@ -66,9 +67,10 @@ def test_forging_adaptive_converts_both_fillets():
 
 
 def test_scene_refinement_switches():
+    assert demo_forging.parse_args([]).refinement is None          # off by default
     args = demo_forging.parse_args(["--no-refine"])
     assert args.refinement is None
-    args = demo_forging.parse_args(["--refine-interference", "0.1", "--refine-length", "inf"])
+    args = demo_forging.parse_args(["--refine", "--refine-interference", "0.1", "--refine-length", "inf"])
     assert args.refinement.max_interference == 0.1 and args.refinement.max_length_ratio == float("inf")
     with pytest.raises(SystemExit):
         demo_forging.parse_args(["--refine-length", "0"])
