@@ -176,15 +176,14 @@ def test_full_efg_serial_and_parallel_agree():
     results = []
     for comm in (MPI.COMM_WORLD, MPI.COMM_SELF):
         fe = de.FEMesh(de.rectangular_billet(40.0, 40.0, 8, 8, comm=comm).mesh)
-        # Measured 1.2e-8 even with much tighter tolerances (2.4e-8 with the defaults):
-        # above the 1e-8 of the FE method; issue 3 keeps this open.
+        # Default tolerances; measured 4.5e-9 on 2 ranks (with implicit hardening; it was
+        # 2.4e-8 before, when the explicit-hardening drift amplified round-off).
         solver = compression_solver(de.Discretization.element_free(fe)[0], 40.0, 0.3, comm,
-                                    de.SolverSettings(linear_solver="mumps", residual_tolerance=1e-8,
-                                                       velocity_tolerance=1e-10, constraint_tolerance=1e-12))
+                                    de.SolverSettings(linear_solver="mumps"))
         solver.run(1.6, 0.4)
         results.append(np.array([r.load for r in solver.history]))
     assert results[0].shape == results[1].shape
-    assert np.max(np.abs(results[0] / results[1] - 1.0)) <= 3e-8
+    assert np.max(np.abs(results[0] / results[1] - 1.0)) <= 1e-8
 
 
 def test_conversion_mid_run_preserves_strain_and_load():
