@@ -48,6 +48,9 @@ def add_common_arguments(parser, stroke, step, friction=0.3):
     parser.add_argument("--refine-length", type=float, default=1.5,
                         help="boundary node refinement: split an EFG boundary segment near a die longer than "
                              "this times the initial boundary edge length (inf: never)")
+    parser.add_argument("--max-boxes", type=int, default=2,
+                        help="most bounding boxes per conversion event (2: the paper's 3 x 3 rule; more "
+                             "applies the rule again inside each box)")
     parser.add_argument("--refine", action="store_true",
                         help="switch boundary node refinement on (off by default: on 2 ranks its runs part "
                              "from the serial ones after some insertions, open issue)")
@@ -67,6 +70,8 @@ def check_common_arguments(parser, args):
         args.criteria = ConversionCriteria(args.min_angle, args.max_angle, args.max_aspect, args.max_interference)
     except ValueError as error:
         parser.error(f"conversion limits: {error}")
+    if args.max_boxes < 1:
+        parser.error(f"--max-boxes must be >= 1, got {args.max_boxes}")
     args.refinement = None
     if args.refine and args.no_refine:
         parser.error("--refine and --no-refine contradict each other")
@@ -104,7 +109,8 @@ def run_scene(name, args, solver, snapshots, extra_summary=None, after_step=None
     start = time.perf_counter()
     volume_initial = solver.volume()
     monitor = AdaptiveConversion(solver, args.criteria, args.alpha_scale, args.quadrature_degree,
-                                 getattr(args, "refinement", None)) if args.method == "adaptive" else None
+                                 getattr(args, "refinement", None), max_boxes=getattr(args, "max_boxes", 2)) \
+        if args.method == "adaptive" else None
     series = None
     write_files = args.out is not None and not args.no_output_files
     if write_files:

@@ -40,14 +40,21 @@ class AdaptiveConversion:
         solver: the solver (pure FE at the start).
         criteria: :class:`ConversionCriteria` (paper defaults: 30/150 deg, 3.5, 5 %).
         alpha_scale, quadrature_degree: EFG settings of the converted region.
-        refinement: :class:`RefinementCriteria` of :meth:`refine` (defaults), or
-            None to switch boundary node refinement off.
+        refinement: :class:`RefinementCriteria` of :meth:`refine`, or None (the
+            default) for no boundary node refinement (with it, runs on several
+            ranks can part from serial ones after some insertions: open).
+        max_boxes: most bounding boxes per event (2: the paper's 3 x 3 rule;
+            more applies the rule again inside each box, see
+            :func:`dolfinx_efg.regions.bounding_boxes`).
     """
 
     def __init__(self, solver, criteria=None, alpha_scale=None, quadrature_degree=None,
-                 refinement=RefinementCriteria()):
+                 refinement=None, max_boxes=2):
         self.solver = solver
         self.refinement = refinement
+        if int(max_boxes) != max_boxes or max_boxes < 1:
+            raise ValueError(f"max_boxes must be an integer >= 1, got {max_boxes!r}")
+        self.max_boxes = int(max_boxes)
         # Reference positions of the view's nodes (original lengths of EFG segments).
         self._x0 = solver.disc.coordinates()
         self._x0_disc = solver.disc
@@ -136,7 +143,7 @@ class AdaptiveConversion:
         # Global decision: gather the distorted cells' vertex coordinates.
         corners = np.vstack(comm.allgather(x[owned_cells[mask]].reshape(-1, 2)))
         n = len(corners) // 4
-        boxes = bounding_boxes(corners, np.ones(n, bool), np.arange(4 * n).reshape(n, 4))
+        boxes = bounding_boxes(corners, np.ones(n, bool), np.arange(4 * n).reshape(n, 4), max_boxes=self.max_boxes)
         converting = cells_in_boxes(x, owned_cells, boxes)
         old = solver.disc
         event = solver.convert(converting, self.alpha_scale, self.quadrature_degree)

@@ -73,13 +73,18 @@ def _enclosing_box(points, pad) -> Box:
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
 
-def bounding_boxes(coords, distorted_cells_mask, cells, rel_tol: float = 1e-6) -> List[Box]:
+def bounding_boxes(coords, distorted_cells_mask, cells, rel_tol: float = 1e-6, max_boxes: int = 2) -> List[Box]:
     """One or two boxes barely enclosing the nodes of the distorted cells.
 
     Liu et al. (2009), Fig. 2: the box barely enclosing all these nodes is cut
     into 3 x 3 subsidiary cells; if its middle column (closed band
     [x0 + w/3, x1 - w/3]) or else its middle row is unoccupied, two boxes are
-    returned, each barely enclosing the nodes on one side. No further split.
+    returned, each barely enclosing the nodes on one side. With the default
+    ``max_boxes = 2`` (the paper) there is no further split; a larger value
+    applies the same test again inside each box while the count allows
+    (distorted spots at four corners would otherwise make two boxes spanning
+    the billet's height: measured in the forging scene at 11 mm, 202 of 400
+    cells converted for 4 distorted ones).
 
     Occupied means some distorted cell's extent (min..max of its vertices)
     meets the band: this covers every node in the band (the paper's test) and
@@ -95,31 +100,53 @@ def bounding_boxes(coords, distorted_cells_mask, cells, rel_tol: float = 1e-6) -
             :func:`dolfinx_efg.quality.distorted_cells`.
         cells: (n_cells, 4) vertex indices.
         rel_tol: relative padding, >= 0.
+        max_boxes: most boxes returned (>= 1; 2: the paper's rule).
 
     Returns:
-        List of 0 (no distorted cell), 1 or 2 boxes (x0, y0, x1, y1), mm.
+        List of 0 (no distorted cell), 1 ... ``max_boxes`` boxes (x0, y0, x1, y1), mm.
     """
     coords, cells = _check_mesh(coords, cells)
     mask = _check_mask("distorted_cells_mask", distorted_cells_mask, cells.shape[0])
     if not (np.isfinite(rel_tol) and rel_tol >= 0.0):
         raise ValueError(f"rel_tol must be finite and >= 0, got {rel_tol!r}")
+    if int(max_boxes) != max_boxes or max_boxes < 1:
+        raise ValueError(f"max_boxes must be an integer >= 1, got {max_boxes!r}")
     cell_points = coords[cells[mask]]                         # (n_distorted, 4, 2)
     if cell_points.shape[0] == 0:
         return []
-    points = cell_points.reshape(-1, 2)
-    cell_lo, cell_hi = cell_points.min(axis=1), cell_points.max(axis=1)
-    lo, hi = cell_lo.min(axis=0), cell_hi.max(axis=0)
+    lo, hi = cell_points.min(axis=(0, 1)), cell_points.max(axis=(0, 1))
     extent = float(np.max(hi - lo))
     pad = rel_tol * (extent if extent > 0.0 else max(1.0, float(np.abs(lo).max())))
+    groups = [cell_points]
+    while len(groups) < max_boxes:
+        # Split the first group the 3 x 3 test splits (largest first); stop when none does.
+        order = sorted(range(len(groups)), key=lambda g: -len(groups[g]))
+        for g in order:
+            halves = _split_3x3(groups[g])
+            if halves is not None:
+                groups[g:g + 1] = halves
+                break
+        else:
+            break
+    return [_enclosing_box(group.reshape(-1, 2), pad) for group in groups]
+
+
+def _split_3x3(cell_points):
+    """The paper's test on the cells' box: (cells one side, cells other side) or None.
+
+    A cell belongs to the side its vertices lie on (an unoccupied middle band
+    means no cell meets it, so every cell is wholly on one side).
+    """
+    cell_lo, cell_hi = cell_points.min(axis=1), cell_points.max(axis=1)
+    lo, hi = cell_lo.min(axis=0), cell_hi.max(axis=0)
     for axis in (0, 1):                       # 0: middle column, 1: middle row
         third = (hi[axis] - lo[axis]) / 3.0
         low_edge, high_edge = lo[axis] + third, hi[axis] - third
         occupied = np.any((cell_lo[:, axis] <= high_edge) & (cell_hi[:, axis] >= low_edge))
         if third > 0.0 and not occupied:
-            x = points[:, axis]
-            return [_enclosing_box(points[x < low_edge], pad),
-                    _enclosing_box(points[x > high_edge], pad)]
-    return [_enclosing_box(points, pad)]
+            below = cell_hi[:, axis] < low_edge
+            return [cell_points[below], cell_points[~below]]
+    return None
 
 
 def _overlap(a: Box, b: Box) -> bool:

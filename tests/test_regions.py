@@ -272,3 +272,23 @@ def test_refine_boundary_nothing_to_do_and_validation():
         refine_boundary(points, die, 0.05, -1.0)
     with pytest.raises(ValueError, match="coords_boundary_polyline"):
         refine_boundary(points[:1], die, 0.05, 8.0)
+
+
+def test_more_boxes_apply_the_3x3_test_again_inside_each_box():
+    # Distorted cells at the four corners (as the forging scene at 11 mm: both punch fillets
+    # and both bottom corners). The paper's rule gives two tall boxes that take in the whole
+    # left and right thirds; with max_boxes = 4 each box is split again, one per corner.
+    coords, cells = grid(9, 9)
+    mask = cell_mask(9, 9, [(0, 0), (0, 8), (8, 0), (8, 8)])
+    two = bounding_boxes(coords, mask, cells)
+    assert len(two) == 2
+    assert_box(sorted(two)[0], (0, 0, 1, 9))
+    four = sorted(bounding_boxes(coords, mask, cells, max_boxes=4))
+    assert len(four) == 4
+    for box, expected in zip(four, [(0, 0, 1, 1), (0, 8, 1, 9), (8, 0, 9, 1), (8, 8, 9, 9)]):
+        assert_box(box, expected)
+    assert np.count_nonzero(cells_in_boxes(coords, cells, four)) == 4
+    # A cluster the test does not split stays one box whatever the limit.
+    assert len(bounding_boxes(coords, cell_mask(9, 9, [(3, 4), (4, 4), (4, 5)]), cells, max_boxes=4)) == 1
+    with pytest.raises(ValueError, match="max_boxes"):
+        bounding_boxes(coords, mask, cells, max_boxes=0)

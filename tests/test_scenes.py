@@ -74,6 +74,10 @@ def test_scene_refinement_switches():
     assert args.refinement.max_interference == 0.1 and args.refinement.max_length_ratio == float("inf")
     with pytest.raises(SystemExit):
         demo_forging.parse_args(["--refine-length", "0"])
+    assert demo_forging.parse_args([]).max_boxes == 2                 # the paper's rule
+    assert demo_forging.parse_args(["--max-boxes", "4"]).max_boxes == 4
+    with pytest.raises(SystemExit):
+        demo_forging.parse_args(["--max-boxes", "0"])
 
 
 def test_scene_rejects_bad_method(capsys):
