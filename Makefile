@@ -1,7 +1,7 @@
 # dolfinx_efg: two commands do all the set-up on a fresh Debian 12 machine (as root).
 #   make demo   install what is missing, run the adaptive forging scene, results under results/forging
 #   make test   install what is missing, run pytest serially and under mpirun -n 2
-#   make docs   run every benchmark (about 30 min) and regenerate docs/benchmarks.md
+#   make docs   run every benchmark (about 5 min on a quiet machine) and regenerate docs/benchmarks.md
 VENV    := .venv
 PYTHON  := $(VENV)/bin/python
 MPIRUN  := mpirun --allow-run-as-root --oversubscribe -n 2
