@@ -42,11 +42,7 @@ def parse_args(argv=None):
     # fillet is a single cell (12 EFG nodes); with alpha_scale 2 its first step diverges.
     parser.set_defaults(alpha_scale=2.5)
     parser.add_argument("--fillet", type=float, default=2.0, help="ram and die fillet radius (mm)")
-    args = parser.parse_args(argv)
-    scene.check_common_arguments(parser, args)
-    if not (0.0 < args.fillet < 8.0):
-        parser.error(f"--fillet must be in (0, 8) mm, got {args.fillet}")
-    return args
+    return scene.parse_scene_args(parser, argv, max_fillet=8.0)
 
 
 def tools(height, fillet, friction):

@@ -39,11 +39,7 @@ def parse_args(argv=None):
     scene.add_common_arguments(parser, stroke=13.72, step=0.4)
     parser.add_argument("--fillet", type=float, default=5.0, help="punch fillet radius (mm)")
     parser.add_argument("--resolution", type=int, default=1, help="refinement of the 441-node billet")
-    args = parser.parse_args(argv)
-    scene.check_common_arguments(parser, args)
-    if not (0.0 < args.fillet < 10.0):
-        parser.error(f"--fillet must be in (0, 10) mm, got {args.fillet}")
-    return args
+    return scene.parse_scene_args(parser, argv, max_fillet=10.0)
 
 
 def punch(height, fillet, friction):

@@ -212,3 +212,12 @@ def abort_on_error():
 
 def new_parser(description):
     return argparse.ArgumentParser(description=description)
+
+
+def parse_scene_args(parser, argv, max_fillet):
+    """Parse, check the common arguments and ``--fillet`` in (0, max_fillet) mm."""
+    args = parser.parse_args(argv)
+    check_common_arguments(parser, args)
+    if not (0.0 < args.fillet < max_fillet):
+        parser.error(f"--fillet must be in (0, {max_fillet:g}) mm, got {args.fillet}")
+    return args

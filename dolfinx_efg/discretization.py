@@ -101,6 +101,7 @@ class Discretization:
         self.node_weights = np.ones((self.n_local, 1))
         self.node_weights[: self.n_fe_local][self.dead] = 0.0
         self.contact_blocks, self.contact_weights = self.node_blocks, self.node_weights
+        self._contact_group_cache = None   # (contact_blocks, nodes, groups) of _contact_groups
         self.parts = []          # custom integration parts, set by update()
         self.quadrature_points_per_cell = 0
         if efg is not None:
@@ -385,8 +386,7 @@ class Discretization:
         for idx, values in node_terms:
             nodes = idx[:, 0]
             if self.contact_blocks.shape[1] == 1:
-                blocks, w = self.contact_blocks[nodes], self.contact_weights[nodes]
-                out.append((blocks, values.reshape(len(nodes), -1) if not matrix else values))
+                out.append((self.contact_blocks[nodes], values.reshape(len(nodes), -1) if not matrix else values))
                 continue
             for rows, blocks, w in self._contact_groups(nodes):
                 v = values[rows]
@@ -403,7 +403,7 @@ class Discretization:
         Returns:
             list of (positions in ``nodes``, blocks (n, k_group) int32, weights (n, k_group)).
         """
-        cache = getattr(self, "_contact_group_cache", None)
+        cache = self._contact_group_cache
         if cache is not None and cache[0] is self.contact_blocks and np.array_equal(cache[1], nodes):
             return cache[2]
         weights = self.contact_weights[nodes]

@@ -228,23 +228,8 @@ class RigidPlasticKernel:
         self.axisymmetric = bool(axisymmetric)
         self.m = float(rate_sensitivity)
         self.n_strain = 4 if axisymmetric else 3
-        # C of eq. 26/28 in the row order of strain_matrix.
+        # C of eq. 26/28 in the strain-rate row order of the module doc (eq. 25/27).
         self.C = np.array([1.0, 1.0, 1.0, 0.0]) if axisymmetric else np.array([1.0, 1.0, 0.0])
-
-    def strain_matrix(self, phi, grad, radius):
-        """B of eq. 25/27: (..., n_strain, 2k) from phi (..., k), grad (..., k, 2)."""
-        shape = phi.shape
-        k = shape[-1]
-        B = np.zeros(shape[:-1] + (self.n_strain, k, 2))
-        gx, gy = grad[..., 0], grad[..., 1]
-        B[..., 0, :, 0] = gx
-        B[..., 1, :, 1] = gy
-        shear = 3 if self.axisymmetric else 2
-        B[..., shear, :, 0] = gy / SQRT2
-        B[..., shear, :, 1] = gx / SQRT2
-        if self.axisymmetric:
-            B[..., 2, :, 0] = phi / radius[..., None]
-        return B.reshape(shape[:-1] + (self.n_strain, 2 * k))
 
     def _strain_rates(self, data: ShapeData, ue: np.ndarray):
         """Strain-rate components e = B u at the plastic points without forming B.
@@ -253,7 +238,7 @@ class RigidPlasticKernel:
             ue: (nc, k, 2) cell velocities (mm/s).
 
         Returns:
-            (e (nc, nq, n_strain) in the row order of :meth:`strain_matrix`,
+            (e (nc, nq, n_strain) in the row order of eq. 25/27 (module doc),
             hoop shape values phi / r (nc, nq, k) or None).
         """
         # L[c, q, i, j] = d u_j / d x_i

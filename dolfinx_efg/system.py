@@ -115,6 +115,7 @@ class CoupledSystem:
         self._extra = (0, np.zeros(0, np.int64), np.zeros(0, np.int32))
         self._couplings = []
         self._finalized = False
+        self._insertions = {}   # id(blocks) -> (weakref, _SummedInsertion or None)
 
     # -- set-up ---------------------------------------------------------------
     def set_extra_nodes(self, n_owned: int, ghosts=None, ghost_owners=None):
@@ -364,7 +365,7 @@ class CoupledSystem:
         """The cached :class:`_SummedInsertion` of ``blocks`` (by identity), or None."""
         if blocks.shape[0] * blocks.shape[1] ** 2 < _SUMMED_INSERTION_MIN_PAIRS:
             return None
-        cache = self.__dict__.setdefault("_insertions", {})
+        cache = self._insertions
         entry = cache.get(id(blocks))
         if entry is None or entry[0]() is not blocks:
             for key in [key for key, (ref, _) in cache.items() if ref() is None]:

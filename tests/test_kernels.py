@@ -159,6 +159,28 @@ def element_dofs(blocks):
     return (2 * blocks[:, :, None] + np.arange(2)).reshape(blocks.shape[0], -1)
 
 
+def dense_elements(blocks, tangent, n):
+    """(n, n) sum of element matrices (nc, 2k, 2k) on ``blocks`` (serial meshes only)."""
+    K = np.zeros((n, n))
+    dofs = element_dofs(blocks)
+    np.add.at(K, (dofs[:, :, None], dofs[:, None, :]), tangent)
+    return K
+
+
+def dense_jacobian(forms, n, rank_one_weight=1.0):
+    """(n, n) DOLFINx-assembled Jacobian forms at the given rank-one weight (restored to 1)."""
+    indices = np.arange(n, dtype=PETSc.IntType)
+    expected = np.zeros((n, n))
+    forms.rank_one_weight.value = rank_one_weight
+    for form in forms.jacobian:
+        A = dolfinx.fem.petsc.assemble_matrix(form)
+        A.assemble()
+        expected += A.getValues(indices, indices)
+        A.destroy()
+    forms.rank_one_weight.value = 1.0
+    return expected
+
+
 GEOMETRIES = pytest.mark.parametrize("axisymmetric, m", [(False, 0.0), (False, 0.3), (True, 0.0), (True, 0.3)])
 
 
@@ -228,16 +250,8 @@ def test_kernel_tangent_matches_forms(axisymmetric, m):
     kernel = RigidPlasticKernel(axisymmetric, m)
     _, _, tangent, _ = evaluate(kernel, data, hardening, u)
     n = 2 * fe.n_owned
-    K = np.zeros((n, n))
-    dofs = element_dofs(data.blocks)
-    np.add.at(K, (dofs[:, :, None], dofs[:, None, :]), tangent)
-    expected = np.zeros((n, n))
-    for form in forms.jacobian:
-        A = dolfinx.fem.petsc.assemble_matrix(form)
-        A.assemble()
-        indices = np.arange(n, dtype=PETSc.IntType)
-        expected += A.getValues(indices, indices)
-        A.destroy()
+    K = dense_elements(data.blocks, tangent, n)
+    expected = dense_jacobian(forms, n)
     np.testing.assert_allclose(K, K.T, atol=1e-12 * np.abs(K).max())
     assert relative(K, expected) < TOLERANCE
 
@@ -299,23 +313,12 @@ def test_secant_tangent_matches_forms(axisymmetric, m):
     fe, forms, data, hardening, u = case(axisymmetric, m, self_comm=True)
     kernel = RigidPlasticKernel(axisymmetric, m)
     n = 2 * fe.n_owned
-    dofs = element_dofs(data.blocks)
-    indices = np.arange(n, dtype=PETSc.IntType)
     matrices = {}
     for theta in (0.0, 1.0):
         _, _, tangent, _ = evaluate(kernel, data, hardening, u, rank_one_weight=theta)
-        K = np.zeros((n, n))
-        np.add.at(K, (dofs[:, :, None], dofs[:, None, :]), tangent)
-        forms.rank_one_weight.value = theta
-        expected = np.zeros((n, n))
-        for form in forms.jacobian:
-            A = dolfinx.fem.petsc.assemble_matrix(form)
-            A.assemble()
-            expected += A.getValues(indices, indices)
-            A.destroy()
-        assert relative(K, expected) < TOLERANCE
+        K = dense_elements(data.blocks, tangent, n)
+        assert relative(K, dense_jacobian(forms, n, theta)) < TOLERANCE
         matrices[theta] = K
-    forms.rank_one_weight.value = 1.0
     assert relative(matrices[0.0], matrices[1.0]) > 1e-3
     # The secant matrix is positive definite on the penalised space (no rank-one cancellation).
     assert np.linalg.eigvalsh(matrices[0.0]).min() > -1e-10 * np.abs(matrices[0.0]).max()

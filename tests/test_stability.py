@@ -121,28 +121,16 @@ def test_direct_tangent_of_kernels_and_forms(axisymmetric, m):
     The identity holds because the plastic density depends on u through the quadratic rate2
     only and K_s freezes d psi / d rate2: a check of both secant implementations.
     """
-    from test_kernels import LIMITING_RATE, PENALTY, case, element_dofs
-    import dolfinx.fem.petsc
-    from petsc4py import PETSc
+    from test_kernels import LIMITING_RATE, PENALTY, case, dense_elements, dense_jacobian, element_dofs
     from dolfinx_efg.kernels import RigidPlasticKernel
     fe, forms, data, hardening, u = case(axisymmetric, m, self_comm=True)
     kernel = RigidPlasticKernel(axisymmetric, m)
     _, residual, secant, _ = kernel.evaluate(data, u, hardening, LIMITING_RATE, PENALTY, rank_one_weight=0.0)
     _, _, newton, _ = kernel.evaluate(data, u, hardening, LIMITING_RATE, PENALTY)
     n = 2 * fe.n_owned
-    K, r = np.zeros((n, n)), np.zeros(n)
-    dofs = element_dofs(data.blocks)
-    np.add.at(K, (dofs[:, :, None], dofs[:, None, :]), secant)
-    np.add.at(r, dofs, residual)
-    expected = np.zeros((n, n))
-    forms.rank_one_weight.value = 0.0
-    for form in forms.jacobian:
-        A = dolfinx.fem.petsc.assemble_matrix(form)
-        A.assemble()
-        indices = np.arange(n, dtype=PETSc.IntType)
-        expected += A.getValues(indices, indices)
-        A.destroy()
-    forms.rank_one_weight.value = 1.0
+    K, r = dense_elements(data.blocks, secant, n), np.zeros(n)
+    np.add.at(r, element_dofs(data.blocks), residual)
+    expected = dense_jacobian(forms, n, rank_one_weight=0.0)
     scale = np.abs(K).max()
     assert np.abs(K - expected).max() < 1e-12 * scale
     np.testing.assert_allclose(K @ u.ravel()[:n], r, atol=1e-11 * np.abs(r).max())
