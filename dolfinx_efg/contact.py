@@ -104,6 +104,9 @@ class ContactManager:
         self.die_active = [np.zeros(n, bool) for _ in self.dies]
         self.die_normal = [np.zeros((n, 2)) for _ in self.dies]
         self.die_multiplier = [np.zeros(n) for _ in self.dies]
+        # Gap closing (close_gaps): target closing rate g0/dt (mm/s) and friction activity.
+        self.die_closing = [np.zeros(n) for _ in self.dies]
+        self.die_activity = [np.ones(n) for _ in self.dies]
         self.plane_nodes = []
         for plane in self.planes:
             on = np.abs((x - plane.point) @ plane.normal) < self.tolerance
@@ -119,13 +122,16 @@ class ContactManager:
     # -- state -----------------------------------------------------------------
     def state(self):
         return ([a.copy() for a in self.die_active], [m.copy() for m in self.die_multiplier],
-                [m.copy() for m in self.plane_multiplier])
+                [m.copy() for m in self.plane_multiplier], [c.copy() for c in self.die_closing],
+                [a.copy() for a in self.die_activity])
 
     def restore(self, state):
-        active, multipliers, plane_multipliers = state
+        active, multipliers, plane_multipliers, closing, activity = state
         self.die_active = [a.copy() for a in active]
         self.die_multiplier = [m.copy() for m in multipliers]
         self.plane_multiplier = [m.copy() for m in plane_multipliers]
+        self.die_closing = [c.copy() for c in closing]
+        self.die_activity = [a.copy() for a in activity]
         self._sets = None
 
     def set_penalty(self, alpha: float, x: np.ndarray, cell_size: float, factor: float):
@@ -164,6 +170,65 @@ class ContactManager:
             x[on] -= offset[:, None] * plane.normal
         return x
 
+    def close_gaps(self, x0, x1, displacements0, displacements1, dt) -> int:
+        """Gap closing: free nodes passing into a die in a step close their gap in it (collective).
+
+        A free boundary node whose motion over the step ends inside a die
+        (deeper than the capture tolerance) joins that die's contact for this
+        step with the target normal velocity ``(v - V_die) . n = -g0 / dt``
+        (``g0`` its gap at the step's start): it lands on the die at the step's
+        end instead of passing into it and being projected back a step later.
+        The load then rises continuously while a side folds onto a die
+        (captured nodes switch on with the gap they close) instead of jumping
+        at an end-of-step capture, whose step differs between discretisations.
+        The node's friction weight is scaled by the fraction of the step its
+        free motion spent beyond the die, ``-g1 / (g0 - g1)`` (continuous too).
+        :meth:`end_gap_closing` makes them ordinary contact nodes after the step.
+
+        Args:
+            x0, x1: (n_local, 2) node positions at the step's start and end (mm)
+                of the last solve.
+            displacements0, displacements1: each die's displacement there (mm).
+            dt: step (s).
+        Returns:
+            (number of nodes added, their mean contact fraction), all ranks.
+        """
+        added, activity = 0, 0.0
+        boundary = self.boundary_nodes & self.owned
+        for k, die in enumerate(self.dies):
+            free = np.flatnonzero(boundary & ~self.die_active[k])
+            if len(free) == 0:
+                continue
+            gap1 = die.signed_distance(x1[free], displacements1[k])
+            deep = gap1 < -self.tolerance
+            if not np.any(deep):
+                continue
+            idx, gap1 = free[deep], gap1[deep]
+            gap0, _, normal = die.closest(x0[idx], displacements0[k])
+            gap0 = np.maximum(gap0, 0.0)
+            self.die_active[k][idx] = True
+            self.die_multiplier[k][idx] = 0.0
+            self.die_normal[k][idx] = normal
+            self.die_closing[k][idx] = gap0 / dt
+            self.die_activity[k][idx] = -gap1 / (gap0 - gap1)
+            added += idx.size
+            activity += float(self.die_activity[k][idx].sum())
+        added = self.fe_mesh.comm.allreduce(added, op=MPI.SUM)
+        activity = self.fe_mesh.comm.allreduce(activity, op=MPI.SUM)
+        if added:
+            self.refresh_active_ghosts()
+            for k in range(len(self.dies)):
+                self.die_closing[k] = self.fe_mesh.owner_values(self.die_closing[k])
+                self.die_activity[k] = self.fe_mesh.owner_values(self.die_activity[k])
+        return added, activity / max(added, 1)
+
+    def end_gap_closing(self):
+        """After a step: nodes that closed their gap are ordinary contact nodes."""
+        for k in range(len(self.dies)):
+            self.die_closing[k][:] = 0.0
+            self.die_activity[k][:] = 1.0
+        self._sets = None
+
     def update_normals(self, x: np.ndarray):
         """Die normals of the active nodes at configuration ``x`` (dies where they are)."""
         self._sets = None
@@ -177,12 +242,18 @@ class ContactManager:
         self.shear_yield = nodal_flow_stress / np.sqrt(3.0)
         self.friction_velocity = float(friction_velocity)
 
-    def boundary_weights(self, x: np.ndarray, active: np.ndarray) -> np.ndarray:
-        """Consistent nodal weight of the contact boundary: int N_I w ds (mm or mm^2)."""
+    def boundary_weights(self, x: np.ndarray, active: np.ndarray, activity=None) -> np.ndarray:
+        """Consistent nodal weight of the contact boundary: int N_I w ds (mm or mm^2).
+
+        ``activity`` (n_local,) scales each edge by the product of its nodes'
+        values (gap-closing nodes: their share of the step in contact).
+        """
         edges = self.fe_mesh.boundary_edges
         both = active[edges[:, 0]] & active[edges[:, 1]] & self.fe_mesh.boundary_edge_owned
         e = edges[both]
         length = np.linalg.norm(x[e[:, 1]] - x[e[:, 0]], axis=1)
+        if activity is not None:
+            length = length * activity[e[:, 0]] * activity[e[:, 1]]
         weights = np.zeros(len(x))
         if self.axisymmetric:
             r0, r1 = x[e[:, 0], 0], x[e[:, 1], 0]
@@ -208,7 +279,7 @@ class ContactManager:
         self._friction = []
         for k, die in enumerate(self.dies):
             if die.friction > 0.0:
-                weights = self.boundary_weights(x, self.die_active[k])
+                weights = self.boundary_weights(x, self.die_active[k], self.die_activity[k])
                 self._friction.append(die.friction * self.shear_yield * weights * 2.0 / np.pi)
             else:
                 self._friction.append(None)
@@ -226,20 +297,29 @@ class ContactManager:
             for k, die in enumerate(self.dies):
                 idx = np.flatnonzero(self.die_active[k] & self.owned)
                 friction = None if self._friction[k] is None else self._friction[k][idx]
-                sets.append((idx, self.die_normal[k][idx], die.velocity, friction))
+                closing = self.die_closing[k][idx]
+                sets.append((idx, self.die_normal[k][idx], die.velocity, friction,
+                             closing if np.any(closing) else None))
             for p, plane in enumerate(self.planes):
                 idx = np.flatnonzero(self.plane_nodes[p] & self.owned)
-                sets.append((idx, np.broadcast_to(plane.normal, (idx.size, 2)), np.zeros(2), None))
+                sets.append((idx, np.broadcast_to(plane.normal, (idx.size, 2)), np.zeros(2), None, None))
             self._sets = sets
         multipliers = self.die_multiplier + self.plane_multiplier
-        return [(idx, normal, velocity, multiplier, friction)
-                for (idx, normal, velocity, friction), multiplier in zip(self._sets, multipliers)]
+        return [(idx, normal, velocity, multiplier, friction, closing)
+                for (idx, normal, velocity, friction, closing), multiplier in zip(self._sets, multipliers)]
 
-    def _kernel(self, idx, normal, velocity, multiplier, friction, u_nodes, need_matrix=True, need_vector=True):
+    @staticmethod
+    def _gap_rate(rel, normal, closing):
+        """Normal constraint g = (v - V_die) . n + g0/dt (mm/s): 0 when the node lands on the die."""
+        gap_rate = np.einsum("ij,ij->i", rel, normal)
+        return gap_rate if closing is None else gap_rate + closing
+
+    def _kernel(self, idx, normal, velocity, multiplier, friction, closing, u_nodes, need_matrix=True,
+                need_vector=True):
         """(energy, force (n, 2) or None, stiffness (n, 2, 2) or None) of one constraint set."""
         u0 = self.friction_velocity
         rel = u_nodes[idx] - velocity
-        gap_rate = np.einsum("ij,ij->i", rel, normal)
+        gap_rate = self._gap_rate(rel, normal, closing)
         kappa, lam = self.kappa[idx], multiplier[idx]
         energy = float(np.dot(0.5 * kappa * gap_rate + lam, gap_rate))
         force = (kappa * gap_rate + lam)[:, None] * normal if need_vector else None
@@ -262,8 +342,7 @@ class ContactManager:
 
         Uses the state of the last :meth:`prepare`; ``u_nodes`` (n_local, 2) in mm/s.
         """
-        return sum(self._kernel(idx, normal, velocity, multiplier, friction, u_nodes, False, False)[0]
-                   for idx, normal, velocity, multiplier, friction in self._terms() if idx.size)
+        return sum(self._kernel(*term, u_nodes, False, False)[0] for term in self._terms() if term[0].size)
 
     def contributions(self, u_nodes: np.ndarray, need_matrix=True):
         """Energy, residual and tangent blocks of all constraints and friction.
@@ -278,10 +357,11 @@ class ContactManager:
         """
         energy = 0.0
         residuals, tangents = [], []
-        for idx, normal, velocity, multiplier, friction in self._terms():
+        for term in self._terms():
+            idx = term[0]
             if idx.size == 0:
                 continue
-            e, force, stiff = self._kernel(idx, normal, velocity, multiplier, friction, u_nodes, need_matrix)
+            e, force, stiff = self._kernel(*term, u_nodes, need_matrix)
             energy += e
             blocks = idx[:, None].astype(np.int32)
             residuals.append((blocks, force))
@@ -298,10 +378,10 @@ class ContactManager:
         forces = []
         terms = list(self._terms())
         for k in range(len(self.dies)):
-            idx, normal, velocity, multiplier, friction = terms[k]
+            idx = terms[k][0]
             out = np.zeros((len(u_nodes), 2))
             if idx.size:
-                out[idx] = -self._kernel(idx, normal, velocity, multiplier, friction, u_nodes, False)[1]
+                out[idx] = -self._kernel(*terms[k], u_nodes, False)[1]
             forces.append(out)
         return forces
 
@@ -317,8 +397,8 @@ class ContactManager:
         """
         worst = 0.0
         gaps = []
-        for idx, normal, velocity, multiplier, _ in self._terms():
-            gap_rate = np.einsum("ij,ij->i", u_nodes[idx] - velocity, normal)
+        for idx, normal, velocity, multiplier, _, closing in self._terms():
+            gap_rate = self._gap_rate(u_nodes[idx] - velocity, normal, closing)
             gaps.append((idx, multiplier, gap_rate))
             if idx.size:
                 worst = max(worst, float(np.max(np.abs(gap_rate))))
@@ -331,9 +411,9 @@ class ContactManager:
     def constraint_violation(self, u_nodes: np.ndarray) -> float:
         """max |g| (mm/s) over all constrained nodes, all ranks."""
         worst = 0.0
-        for idx, normal, velocity, _, _ in self._terms():
+        for idx, normal, velocity, _, _, closing in self._terms():
             if idx.size:
-                g = np.einsum("ij,ij->i", u_nodes[idx] - velocity, normal)
+                g = self._gap_rate(u_nodes[idx] - velocity, normal, closing)
                 worst = max(worst, float(np.max(np.abs(g))))
         return self.fe_mesh.comm.allreduce(worst, op=MPI.MAX)
 

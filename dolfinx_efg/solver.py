@@ -39,6 +39,15 @@ fixed configuration, then moves the nodes (updated Lagrangian, paper section
 * **Step cut-back**: a Newton failure (no convergence, a non-finite value or a
   singular tangent) restores the step's start and halves the step, up to
   ``max_cutbacks`` times, then raises :class:`NewtonDivergedError`.
+* **Capture step control** (``capture_step_control``, default on): a step
+  in which a free boundary node would end inside a die (fold-over in upsetting
+  with friction, a die arriving) is redone in two parts, up to the stroke where
+  that node reaches the die and the rest, so the node is captured when it
+  touches instead of at the end of the step that passed it (then up to one
+  step's travel late and projected back). The regular stroke grid is kept.
+  Measured, plane-strain upsetting m = 0.3: without it the loads of two
+  discretisations jumped one step apart at each fold-over capture (1.5 %
+  spikes between the ``coupled`` and ``fe`` curves).
 * **Time integration**: the explicit update ``x += v dt`` loses volume at
   first order in the step (homogeneous compression: 1 % volume at 50 %
   reduction with 1 % steps). The default ``"ab2"`` moves nodes and accumulates
@@ -91,6 +100,13 @@ class _StepFailed(Exception):
     pass
 
 
+#: Contact edges whose end normals turn by more than this (degrees) are on a curved die part.
+_STRAIGHT_EDGE_ANGLE = 1.0
+
+#: Capture step control: most re-solves of one step for nodes closing their gap.
+_CLOSING_ROUNDS = 3
+
+
 @dataclass
 class SolverSettings:
     """Numerical settings of the rigid-plastic solver (see the module doc)."""
@@ -110,6 +126,8 @@ class SolverSettings:
     efg_stabilization: float = 0.0
     implicit_hardening: bool = True
     contact_tolerance: float = 1e-4
+    #: Free nodes that would pass into a die during a step close their gap in it (module doc).
+    capture_step_control: bool = True
     #: Limiting-rate ratios below this are reached by continuation (see :meth:`RigidPlasticSolver.newton`).
     continuation_ratio: float = 1e-2
 
@@ -216,6 +234,7 @@ class RigidPlasticSolver:
         self.kernel = RigidPlasticKernel(axisymmetric, material.rate_sensitivity)
         self.rank_one_weight = 1.0   # of the Newton tangent; see newton()
         self._step_dt = None         # length of the step being solved (s); None: explicit hardening
+        self._explicit_hardening_steps = 0   # steps left with explicit hardening (after a conversion)
         #: beta (MPa s) of the kernels' strain-rate-gradient stabilisation of meshless cells.
         self.efg_stabilization = self.settings.efg_stabilization * self.reference_stress / self.reference_rate
         edges = discretization.boundary_edges[discretization.boundary_edge_owned]
@@ -453,6 +472,9 @@ class RigidPlasticSolver:
                  "interface_cells": comm.allreduce(len(new.interface_cells), op=MPI.SUM)}
         self.conversions.append(event)
         self.conversion_maps = maps
+        # The previous rates came from the FE field: the new discretisation's first
+        # solve has no consistent reference (see _hardening_coefficients).
+        self._explicit_hardening_steps = 1
         return event
 
     def insert_boundary_nodes(self, segments, points, contact_die=None):
@@ -609,8 +631,13 @@ class RigidPlasticSolver:
         """
         h = self.material.hardening(strain)
         dt = self._step_dt
-        # The first step has no previous rate to refer to: explicit there.
-        if dt is None or not self.settings.implicit_hardening or not self.history:
+        # The first step has no previous rate to refer to: explicit there. So is the
+        # first step after a conversion: the previous rates are the FE field's, and
+        # where the new EFG field is sharper (a punch corner) b (rate - rate_prev)
+        # stiffens it for that step (measured, extrusion scene, first event: +7.2 %
+        # load against fe in that step, +3.0 % explicit, then +2.8 % either way).
+        if (dt is None or not self.settings.implicit_hardening or not self.history
+                or self._explicit_hardening_steps > 0):
             return h, None
         # Secant over at least the mean rate's increment: at a point that was rigid
         # (rate_prev ~ rate_0) the tangent slope at a small strain (n h / eps) would
@@ -929,7 +956,24 @@ class RigidPlasticSolver:
                 dt *= 0.5
         record.cutbacks = cutbacks
         self.history.append(record)
+        self._explicit_hardening_steps = max(self._explicit_hardening_steps - 1, 0)
         return record
+
+    def _step_motion(self, dt):
+        """Solved rates and the AB2 (or Euler) nodal velocity and rates of a step of ``dt``."""
+        rate_fe0, rate_custom0 = self._rates()
+        rate_fe, rate_custom = rate_fe0, rate_custom0
+        v0 = self._u_nodes().copy()
+        v = v0
+        previous = self._previous
+        if self.settings.time_integration == "ab2" and previous is not None:
+            # Adams-Bashforth 2 on the nodal trajectories and the strain, variable step.
+            v_prev, rate_fe_prev, rate_custom_prev, dt_prev = previous
+            w = 0.5 * dt / dt_prev
+            v = (1.0 + w) * v0 - w * v_prev
+            rate_fe = (1.0 + w) * rate_fe0 - w * rate_fe_prev
+            rate_custom = [(1.0 + w) * a - w * b for a, b in zip(rate_custom0, rate_custom_prev)]
+        return (v0, rate_fe0, rate_custom0), (v, rate_fe, rate_custom)
 
     def _advance_once(self, dt, x0, d0, strain0):
         dies = self.contact.dies
@@ -937,29 +981,39 @@ class RigidPlasticSolver:
         self._step_dt = dt
         self.prepare_step_state()
         iterations, reactions = self._solve_at(x0, strain_fe0, strain_custom0, d0)
-        rate_fe0, rate_custom0 = self._rates()
-        rate_fe, rate_custom = rate_fe0, rate_custom0
-        load_stroke = self._stroke_of(d0)
-        v = self._u_nodes().copy()
-        previous, self._previous = self._previous, (v.copy(), rate_fe0.copy(), [r.copy() for r in rate_custom0], dt)
-        if self.settings.time_integration == "ab2" and previous is not None:
-            # Adams-Bashforth 2 on the nodal trajectories and the strain, variable step.
-            v_prev, rate_fe_prev, rate_custom_prev, dt_prev = previous
-            w = 0.5 * dt / dt_prev
-            v = (1.0 + w) * v - w * v_prev
-            rate_fe = (1.0 + w) * rate_fe0 - w * rate_fe_prev
-            rate_custom = [(1.0 + w) * a - w * b for a, b in zip(rate_custom0, rate_custom_prev)]
+        solved, (v, rate_fe, rate_custom) = self._step_motion(dt)
+        d1 = [d + dt * die.velocity for die, d in zip(dies, d0)]
         forces = self.contact.die_forces(reactions)
+        if self.settings.capture_step_control:
+            # Free nodes that would end the step inside a die close their gap in it
+            # instead (ContactManager.close_gaps); a few rounds, as closing one node can
+            # push its neighbour in. The step's die force is the average over the step:
+            # the free solve's until the touch, the closing solve's after it.
+            free_forces, in_contact = forces, None
+            for _ in range(_CLOSING_ROUNDS):
+                added, activity = self.contact.close_gaps(x0, x0 + dt * v, d0, d1, dt)
+                if not added:
+                    break
+                in_contact = activity if in_contact is None else in_contact
+                more, reactions = self._solve_at(x0, strain_fe0, strain_custom0, d0)
+                iterations += more
+                solved, (v, rate_fe, rate_custom) = self._step_motion(dt)
+            if in_contact is not None:
+                forces = [(1.0 - in_contact) * f0 + in_contact * f1
+                          for f0, f1 in zip(free_forces, self.contact.die_forces(reactions))]
+        self._previous = (solved[0].copy(), solved[1].copy(), [r.copy() for r in solved[2]], dt)
+        load_stroke = self._stroke_of(d0)
         x1 = x0 + dt * v
-        for die, d in zip(dies, d0):
-            die.displacement = d + dt * die.velocity
+        for die, d in zip(dies, d1):
+            die.displacement = d
         self.disc.set_coordinates(x1)
         self.effective_strain = strain_fe0 + dt * rate_fe
         self.custom_strain = [a + dt * r for a, r in zip(strain_custom0, rate_custom)]
-        self.effective_rate = rate_fe0
-        self.custom_rate = rate_custom0
+        self.effective_rate = solved[1]
+        self.custom_rate = solved[2]
         self.time += dt
         # Nodes reaching a die become contact nodes (fold-over), put on the die surface.
+        self.contact.end_gap_closing()
         x1 = self.contact.capture(self.disc.coordinates())
         self.contact.refresh_active_ghosts()
         self.disc.set_coordinates(x1)
@@ -971,10 +1025,29 @@ class RigidPlasticSolver:
                           contact_nodes=self.contact.active_counts())
 
     def _constrained_edges(self):
-        """Boundary edges whose two nodes share a die's contact or a symmetry plane."""
+        """Boundary edges whose two nodes share a straight part of a die's contact, or a symmetry plane.
+
+        The meshless contact rows average over these edges
+        (:meth:`Discretization.update`): on a straight part the die normal is
+        the same along the edge, and the average holds the MLS field on the die
+        between the nodes (nodal collocation lets it bulge in between: the
+        homogeneous flow is then not the discrete solution, measured 1.0 %
+        load error at 50 % upsetting). On a curved part (the end normals
+        differ by more than ``_STRAIGHT_EDGE_ANGLE``) the node's normal is
+        wrong along the chord to first order in the turn, and the average
+        then forbids tangential stretching along the arc (``u_t`` growing with
+        the arc angle gives ``(v - V) . n_I ~ u_t' (theta - theta_I)^2``): the
+        nodes on a fillet keep nodal rows. Measured, forging scene full EFG at
+        5.8 mm: +3.7 % load against ``fe`` with averaging on the fillets,
+        +0.5 % with nodal rows there.
+        """
         edges = self.disc.boundary_edges
         mask = np.zeros(len(edges), dtype=bool)
-        for active in self.contact.die_active + self.contact.plane_nodes:
+        straight = np.cos(np.radians(_STRAIGHT_EDGE_ANGLE))
+        for active, normal in zip(self.contact.die_active, self.contact.die_normal):
+            same = np.einsum("ij,ij->i", normal[edges[:, 0]], normal[edges[:, 1]]) >= straight
+            mask |= active[edges[:, 0]] & active[edges[:, 1]] & same
+        for active in self.contact.plane_nodes:
             mask |= active[edges[:, 0]] & active[edges[:, 1]]
         return mask
 

@@ -8,7 +8,7 @@ import demo_upsetting as demo
 import dolfinx_efg as de
 
 
-def small_solver(friction=0.3, axisymmetric=False, comm=MPI.COMM_WORLD):
+def small_solver(friction=0.3, axisymmetric=False, comm=MPI.COMM_WORLD, settings=None):
     billet = de.rectangular_billet(10.0, 8.0, 4, 4, comm=comm)
     material = de.PowerLaw(68.9, 0.1)
     dies = [de.flat_die("top", 8.0, "down", (0.0, -1.0), friction),
@@ -16,7 +16,7 @@ def small_solver(friction=0.3, axisymmetric=False, comm=MPI.COMM_WORLD):
     planes = [de.SymmetryPlane("axis", (0.0, 0.0), (1.0, 0.0))] if axisymmetric else \
         [de.SymmetryPlane("centre", (5.0, 0.0), (1.0, 0.0))]
     return de.RigidPlasticSolver(de.FEMesh(billet.mesh), material, dies, planes,
-                                 axisymmetric=axisymmetric)
+                                 axisymmetric=axisymmetric, settings=settings)
 
 
 @pytest.mark.parametrize("axisymmetric", [False, True])
@@ -129,6 +129,39 @@ def test_fold_over_nodes_become_contact_nodes(friction_runs):
     """With sticking friction the free sides fold onto the dies (paper billet: 21 nodes per face at the start)."""
     summary, _, _ = friction_runs["plane-strain", 1.0]
     assert summary["contact_nodes"]["top"] > 21 and summary["contact_nodes"]["bottom"] > 21
+
+
+def test_fold_over_nodes_close_their_gap_instead_of_being_projected():
+    """Capture step control: a side node folding onto a die lands on it in the step it
+    reaches it (Euler update: exactly), instead of passing into it and being put back."""
+    worst, closed = {}, {}
+    for control in (False, True):
+        billet = de.rectangular_billet(40.0, 40.0, 10, 10)
+        dies = [de.flat_die("top", 40.0, "down", (0.0, -1.0), 1.0), de.flat_die("bottom", 0.0, "up", friction=1.0)]
+        solver = de.RigidPlasticSolver(
+            de.FEMesh(billet.mesh), de.PowerLaw(68.9, 0.1), dies, [de.SymmetryPlane("centre", (20.0, 0.0), (1.0, 0.0))],
+            settings=de.SolverSettings(time_integration="euler", capture_step_control=control))
+        contact = solver.contact
+        capture, close_gaps = contact.capture, contact.close_gaps
+        worst[control], closed[control] = 0.0, 0
+
+        def measured_capture(x):
+            y = capture(x)
+            worst[control] = max(worst[control], float(np.abs(y - x).max(initial=0.0)))
+            return y
+
+        def counted_close_gaps(*args):
+            added, fraction = close_gaps(*args)
+            assert added == 0 or 0.0 < fraction <= 1.0
+            closed[control] += added
+            return added, fraction
+
+        contact.capture, contact.close_gaps = measured_capture, counted_close_gaps
+        solver.run(16.0, 0.8)          # the sides fold onto both dies at 12.0-12.8 mm
+        worst[control] = solver.comm.allreduce(worst[control], op=MPI.MAX)
+    assert closed[True] >= 4 and closed[False] == 0     # both sides, both dies
+    assert worst[False] > 0.1          # projected back: 0.23 mm measured
+    assert worst[True] < 1e-6          # landed on the die
 
 
 def test_tensile_contact_nodes_are_released():
