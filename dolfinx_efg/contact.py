@@ -107,6 +107,7 @@ class ContactManager:
         # Gap closing (close_gaps): target closing rate g0/dt (mm/s) and friction activity.
         self.die_closing = [np.zeros(n) for _ in self.dies]
         self.die_activity = [np.ones(n) for _ in self.dies]
+        self._gap_after_capture = [np.full(n, np.nan) for _ in self.dies]
         self.plane_nodes = []
         for plane in self.planes:
             on = np.abs((x - plane.point) @ plane.normal) < self.tolerance
@@ -154,6 +155,10 @@ class ContactManager:
             active = self.die_active[k]
             candidates = np.flatnonzero(boundary | active)
             gap, closest, normal = die.closest(x[candidates])
+            # Gaps at the step's end (the next step's start): close_gaps skips the
+            # nodes that cannot reach the die in a step.
+            self._gap_after_capture[k][:] = np.nan
+            self._gap_after_capture[k][candidates] = gap
             touching = gap < self.tolerance
             new = candidates[touching & ~active[candidates]]
             self.die_multiplier[k][new] = 0.0
@@ -195,8 +200,14 @@ class ContactManager:
         """
         added, activity = 0, 0.0
         boundary = self.boundary_nodes & self.owned
+        travel = np.linalg.norm(x1 - x0, axis=1)
         for k, die in enumerate(self.dies):
             free = np.flatnonzero(boundary & ~self.die_active[k])
+            # The signed distance is 1-Lipschitz in the point and in the die's
+            # translation: a node whose gap exceeds both travels cannot reach it.
+            reach = travel[free] + np.linalg.norm(displacements1[k] - displacements0[k]) + self.tolerance
+            gap_start = self._gap_after_capture[k][free]
+            free = free[~(gap_start > reach)]            # unknown (NaN) gaps stay
             if len(free) == 0:
                 continue
             gap1 = die.signed_distance(x1[free], displacements1[k])
@@ -234,7 +245,11 @@ class ContactManager:
         self._sets = None
         for k, die in enumerate(self.dies):
             idx = np.flatnonzero(self.die_active[k])
-            if idx.size:
+            if idx.size == 0:
+                continue
+            if die.straight:
+                self.die_normal[k][idx] = die.profile[0].closest(np.zeros((1, 2)))[1]
+            else:
                 self.die_normal[k][idx] = die.closest(x[idx])[2]
 
     def set_friction_state(self, nodal_flow_stress: np.ndarray, friction_velocity: float):

@@ -135,6 +135,11 @@ class RigidDie:
                                  f"{first.end_points()[1]}")
 
     @property
+    def straight(self) -> bool:
+        """One segment: the same normal everywhere."""
+        return len(self.profile) == 1 and isinstance(self.profile[0], Segment)
+
+    @property
     def moving(self) -> bool:
         return bool(np.any(self.velocity != 0.0))
 

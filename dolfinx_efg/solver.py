@@ -39,15 +39,20 @@ fixed configuration, then moves the nodes (updated Lagrangian, paper section
 * **Step cut-back**: a Newton failure (no convergence, a non-finite value or a
   singular tangent) restores the step's start and halves the step, up to
   ``max_cutbacks`` times, then raises :class:`NewtonDivergedError`.
-* **Capture step control** (``capture_step_control``, default on): a step
-  in which a free boundary node would end inside a die (fold-over in upsetting
-  with friction, a die arriving) is redone in two parts, up to the stroke where
-  that node reaches the die and the rest, so the node is captured when it
-  touches instead of at the end of the step that passed it (then up to one
-  step's travel late and projected back). The regular stroke grid is kept.
-  Measured, plane-strain upsetting m = 0.3: without it the loads of two
-  discretisations jumped one step apart at each fold-over capture (1.5 %
-  spikes between the ``coupled`` and ``fe`` curves).
+* **Capture step control** (``capture_step_control``, default on): a free
+  boundary node whose motion over a step would end inside a die (a side
+  folding onto a die with friction, a die arriving) closes its gap in that
+  step instead: it joins the contact with the target normal velocity
+  ``-g0 / dt`` (``g0`` its gap at the step's start) and the step is solved
+  again (:meth:`ContactManager.close_gaps`), so it lands on the die instead of
+  passing into it and being projected back (up to a step's travel) at the
+  step's end. The step's die force is the average over the step, the free
+  solve's until the touch and the closing solve's after it (touch fraction
+  from the linear gap), and the node's friction weight is scaled likewise, so
+  the load rises within the step where the touch falls instead of jumping at
+  the next step. Measured, plane-strain upsetting m = 0.3, ``coupled``
+  (central box) against ``fe``: 1.45 % max difference without it (two fold-over
+  captures one step apart), 0.80 % with it.
 * **Time integration**: the explicit update ``x += v dt`` loses volume at
   first order in the step (homogeneous compression: 1 % volume at 50 %
   reduction with 1 % steps). The default ``"ab2"`` moves nodes and accumulates
@@ -61,8 +66,10 @@ fixed configuration, then moves the nodes (updated Lagrangian, paper section
   mechanism perturbations step after step; so did ramping the first AB2 steps.)
 * **Effective strain** accumulates at the quadrature points (2 x 2 in FE
   cells, the EFG rule in background and interface cells) with the same rule as
-  the nodes; the flow stress of a solve is taken at the strain of the step's
-  start.
+  the nodes. The flow stress of a solve is implicit in the step's strain
+  increment (``implicit_hardening``, :meth:`RigidPlasticSolver._hardening_coefficients`),
+  explicit (at the step's start) in the run's first step and in the first
+  step after a conversion, which have no consistent previous rate.
 * **Discretisations**: the solver works on a
   :class:`dolfinx_efg.discretization.Discretization` (plain FE, full EFG or
   coupled). FE cells are assembled by DOLFINx, EFG and interface cells by

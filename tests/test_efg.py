@@ -218,7 +218,12 @@ def test_conversion_mid_run_preserves_strain_and_load():
     w_before = MPI.COMM_WORLD.allreduce(float(np.sum(work[old_cells] * det[old_cells] * gauss_w)), op=MPI.SUM)
     print("conversion: strain integral", after / before - 1.0, "plastic work", w_after / w_before - 1.0)
     assert abs(w_after / w_before - 1.0) < 1e-6
-    solver.run(2.0, 0.4)
+    # The first step after the event hardens explicitly (its previous rates are the FE
+    # field's), the next ones implicitly again.
+    assert solver._hardening_coefficients(solver.custom_strain[0], solver.custom_rate[0])[1] is None
+    solver.advance(0.4)
+    assert solver._hardening_coefficients(solver.custom_strain[0], solver.custom_rate[0])[1] is not None
+    solver.run(1.6, 0.4)
     _, reference = solver_fe()
     reference.run(6.0, 0.4)
     loads = np.array([r.load for r in solver.history])

@@ -110,3 +110,25 @@ def test_adaptive_scene_same_on_all_ranks_and_alone(module, stroke):
     assert e_all == e_one
     assert s_all.shape == s_one.shape and np.array_equal(s_all, s_one)
     assert np.max(np.abs(l_all / l_one - 1.0)) <= 1e-6
+
+
+def test_meshless_contact_rows_average_only_over_straight_die_parts():
+    """Edges with both nodes on the punch average the meshless contact rows only where
+    the die normal does not turn along them (not on a fillet: nodal rows there)."""
+    args = demo_forging.parse_args(["--method", "efg"])
+    _, solver = demo_forging.build_model(args)
+    contact = solver.contact
+    edges = solver.disc.boundary_edges
+    x = solver.disc.coordinates()
+    top = np.flatnonzero(np.isclose(x[edges[:, 0], 1], 40.0) & np.isclose(x[edges[:, 1], 1], 40.0)
+                         & (x[edges, 0].min(axis=1) > 12.0) & (x[edges, 0].max(axis=1) < 28.0))
+    assert MPI.COMM_WORLD.allreduce(len(top), op=MPI.SUM) > 0
+    assert np.all(solver._constrained_edges()[top])       # on the flat face: averaged
+    if len(top) == 0:
+        return
+    a, b = edges[top[0]]
+    turned = np.radians(5.0)                               # a fillet of R = 5 mm turns 23 deg per 2 mm edge
+    contact.die_normal[0][b] = [np.sin(turned), -np.cos(turned)]
+    mask = solver._constrained_edges()
+    assert not mask[top[0]]
+    assert np.all(mask[top[1:]] | np.any(edges[top[1:]] == b, axis=1))
