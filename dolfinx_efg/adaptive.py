@@ -41,8 +41,7 @@ class AdaptiveConversion:
         criteria: :class:`ConversionCriteria` (paper defaults: 30/150 deg, 3.5, 5 %).
         alpha_scale, quadrature_degree: EFG settings of the converted region.
         refinement: :class:`RefinementCriteria` of :meth:`refine`, or None (the
-            default) for no boundary node refinement (with it, runs on several
-            ranks can part from serial ones after some insertions: open).
+            default) for no boundary node refinement.
         max_boxes: most bounding boxes per event (2: the paper's 3 x 3 rule;
             more applies the rule again inside each box, see
             :func:`dolfinx_efg.regions.bounding_boxes`).

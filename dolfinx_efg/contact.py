@@ -73,6 +73,15 @@ class SymmetryPlane:
         self.point = np.asarray(self.point, float)
 
 
+def _axis_of(normal):
+    """0 or 1 if ``normal`` is that coordinate axis (either sign), else None."""
+    normal = np.asarray(normal, float)
+    for axis in (0, 1):
+        if abs(abs(normal[axis]) - 1.0) <= 1e-12 and abs(normal[1 - axis]) <= 1e-12:
+            return axis
+    return None
+
+
 class ContactManager:
     """Active sets, multipliers and the contact/friction kernels.
 
@@ -115,6 +124,12 @@ class ContactManager:
                 raise ValueError(f"symmetry plane {plane.name!r} contains no node of the billet")
             self.plane_nodes.append(on)
         self.plane_multiplier = [np.zeros(n) for _ in self.planes]
+        # Exact (eliminated) normal constraints of FE nodes on axis-aligned straight
+        # dies and planes (exact_constraints); the solver switches them on.
+        self.exact_nodes = False
+        self._die_axis = [_axis_of(die.profile[0].closest(np.zeros((1, 2)))[1][0]) if die.straight else None
+                          for die in self.dies]
+        self._plane_axis = [_axis_of(plane.normal) for plane in self.planes]
         self.kappa = np.zeros(n)
         self.shear_yield = np.zeros(n)
         self.friction_velocity = 1.0
@@ -300,28 +315,75 @@ class ContactManager:
                 self._friction.append(None)
 
     def _terms(self):
-        """(nodes, normals, die velocity, multipliers, friction coefficients) per constraint set.
+        """Kernel terms ``(nodes, normals, die velocity, multipliers or None, friction or None, closing or None)``.
 
-        The node sets, normals and friction coefficients are gathered once per
-        state (a Newton iteration uses them five times or more); every method that
-        changes active sets or normals drops them. The multiplier arrays are
-        looked up live (they are updated in place during the iterations).
+        One term per constraint set (die or symmetry plane) for its
+        augmented-Lagrangian nodes, plus, where ``exact_nodes`` takes some of a
+        die's nodes out of the augmented Lagrangian (:meth:`exact_constraints`),
+        a friction-only term (multipliers None) for those. ``self._term_set``
+        holds the constraint set of each term. The node sets, normals and
+        friction coefficients are gathered once per state (a Newton iteration
+        uses them five times or more); every method that changes active sets or
+        normals drops them. The multiplier arrays are looked up live (they are
+        updated in place during the iterations).
         """
         if self._sets is None:
-            sets = []
-            for k, die in enumerate(self.dies):
-                idx = np.flatnonzero(self.die_active[k] & self.owned)
-                friction = None if self._friction[k] is None else self._friction[k][idx]
-                closing = self.die_closing[k][idx]
-                sets.append((idx, self.die_normal[k][idx], die.velocity, friction,
-                             closing if np.any(closing) else None))
-            for p, plane in enumerate(self.planes):
-                idx = np.flatnonzero(self.plane_nodes[p] & self.owned)
-                sets.append((idx, np.broadcast_to(plane.normal, (idx.size, 2)), np.zeros(2), None, None))
-            self._sets = sets
+            sets, owner, exact = [], [], []
+            n_fe = getattr(self.fe_mesh, "n_fe_local", self.fe_mesh.n_local)
+            constraint_sets = [(self.die_active[k] & self.owned, self.die_normal[k], die.velocity,
+                                self._friction[k], self.die_closing[k], self._die_axis[k])
+                               for k, die in enumerate(self.dies)]
+            constraint_sets += [(self.plane_nodes[p] & self.owned, None, np.zeros(2), None, None, self._plane_axis[p])
+                                for p in range(len(self.planes))]
+            for k, (active, normals, velocity, friction, closing, axis) in enumerate(constraint_sets):
+                idx = np.flatnonzero(active)
+                normal = np.broadcast_to(self.planes[k - len(self.dies)].normal, (idx.size, 2)) \
+                    if normals is None else normals[idx]
+                is_exact = np.zeros(idx.size, dtype=bool)
+                if self.exact_nodes and axis is not None:
+                    is_exact = idx < n_fe
+                closing_idx = None if closing is None else closing[idx]
+                al = ~is_exact
+                sets.append((idx[al], normal[al], velocity,
+                             None if friction is None else friction[idx[al]],
+                             None if closing_idx is None or not np.any(closing_idx[al]) else closing_idx[al]))
+                owner.append(k)
+                if np.any(is_exact) and friction is not None:
+                    sets.append((idx[is_exact], normal[is_exact], velocity, friction[idx[is_exact]], None))
+                    owner.append(-1 - k)        # friction-only term of set k
+                exact.append(None if not np.any(is_exact) else
+                             (idx[is_exact], axis, normal[is_exact, axis],
+                              velocity[axis] - normal[is_exact, axis] * (0.0 if closing_idx is None
+                                                                          else closing_idx[is_exact])))
+            self._sets, self._term_set, self._exact = sets, owner, exact
         multipliers = self.die_multiplier + self.plane_multiplier
-        return [(idx, normal, velocity, multiplier, friction, closing)
-                for (idx, normal, velocity, friction, closing), multiplier in zip(self._sets, multipliers)]
+        return [(idx, normal, velocity, multipliers[k] if k >= 0 else None, friction, closing)
+                for (idx, normal, velocity, friction, closing), k in zip(self._sets, self._term_set)]
+
+    def exact_constraints(self):
+        """FE nodes whose normal constraint is exact (row elimination, not augmented Lagrangian).
+
+        With ``exact_nodes`` (the solver's ``SolverSettings.exact_straight_constraints``),
+        an FE node on a straight die whose normal is a coordinate axis (flat
+        dies, container walls) or on an axis-aligned symmetry plane has the
+        constraint ``v_axis = V_axis - n_axis g0/dt`` on one dof: the solver
+        sets that dof and eliminates its row and column. Meshless nodes
+        (boundary-averaged rows) and curved dies keep the augmented Lagrangian.
+
+        Returns:
+            (local dof indices (2 node + axis) of owned FE nodes, prescribed values
+            (mm/s), per constraint set: None or (nodes, axis, normal sign)).
+        """
+        self._terms()
+        dofs, values = [], []
+        for entry in self._exact:
+            if entry is not None:
+                idx, axis, _, target = entry
+                dofs.append(2 * idx + axis)
+                values.append(target)
+        if not dofs:
+            return np.zeros(0, dtype=np.int32), np.zeros(0), self._exact
+        return np.concatenate(dofs).astype(np.int32), np.concatenate(values), self._exact
 
     @staticmethod
     def _gap_rate(rel, normal, closing):
@@ -334,11 +396,16 @@ class ContactManager:
         """(energy, force (n, 2) or None, stiffness (n, 2, 2) or None) of one constraint set."""
         u0 = self.friction_velocity
         rel = u_nodes[idx] - velocity
-        gap_rate = self._gap_rate(rel, normal, closing)
-        kappa, lam = self.kappa[idx], multiplier[idx]
-        energy = float(np.dot(0.5 * kappa * gap_rate + lam, gap_rate))
-        force = (kappa * gap_rate + lam)[:, None] * normal if need_vector else None
-        stiff = kappa[:, None, None] * normal[:, :, None] * normal[:, None, :] if need_matrix else None
+        if multiplier is None:                 # friction only (exact normal constraint)
+            energy = 0.0
+            force = np.zeros((idx.size, 2)) if need_vector else None
+            stiff = np.zeros((idx.size, 2, 2)) if need_matrix else None
+        else:
+            gap_rate = self._gap_rate(rel, normal, closing)
+            kappa, lam = self.kappa[idx], multiplier[idx]
+            energy = float(np.dot(0.5 * kappa * gap_rate + lam, gap_rate))
+            force = (kappa * gap_rate + lam)[:, None] * normal if need_vector else None
+            stiff = kappa[:, None, None] * normal[:, :, None] * normal[:, None, :] if need_matrix else None
         if friction is not None:
             tangent = np.stack([-normal[:, 1], normal[:, 0]], axis=1)
             slip = np.einsum("ij,ij->i", rel, tangent)
@@ -384,20 +451,29 @@ class ContactManager:
                 tangents.append((blocks, stiff))
         return energy, residuals, tangents
 
-    def die_node_forces(self, u_nodes: np.ndarray) -> list:
+    def die_node_forces(self, u_nodes: np.ndarray, exact_reactions=None) -> list:
         """Force of each die on the billet at its owned contact nodes: (n_local, 2) arrays (N/mm or N).
 
         The constraint's force on the node velocity is the die's reaction with
         the opposite sign (at convergence it equals the internal force there).
+
+        Args:
+            u_nodes: (n_local, 2) velocities at the nodes (mm/s).
+            exact_reactions: residual without the exact constraints at the local
+                dofs (2 node + axis), for the nodes of :meth:`exact_constraints`.
         """
-        forces = []
-        terms = list(self._terms())
-        for k in range(len(self.dies)):
-            idx = terms[k][0]
-            out = np.zeros((len(u_nodes), 2))
-            if idx.size:
-                out[idx] = -self._kernel(*terms[k], u_nodes, False)[1]
-            forces.append(out)
+        forces = [np.zeros((len(u_nodes), 2)) for _ in self.dies]
+        for term, k in zip(self._terms(), self._term_set):
+            k = k if k >= 0 else -1 - k
+            if k < len(self.dies) and term[0].size:
+                forces[k][term[0]] -= self._kernel(*term, u_nodes, False)[1]
+        if exact_reactions is not None:
+            # Exact nodes: the die supplies what the rest of the residual leaves at
+            # the constrained dof (the normal axis; friction is tangential).
+            for k, entry in enumerate(self._exact[: len(self.dies)]):
+                if entry is not None:
+                    idx, axis, _, _ = entry
+                    forces[k][idx, axis] += exact_reactions[2 * idx + axis]
         return forces
 
     def update_multipliers(self, u_nodes: np.ndarray, skip_below: float = 0.0) -> float:
@@ -413,6 +489,8 @@ class ContactManager:
         worst = 0.0
         gaps = []
         for idx, normal, velocity, multiplier, _, closing in self._terms():
+            if multiplier is None:
+                continue
             gap_rate = self._gap_rate(u_nodes[idx] - velocity, normal, closing)
             gaps.append((idx, multiplier, gap_rate))
             if idx.size:
@@ -426,8 +504,8 @@ class ContactManager:
     def constraint_violation(self, u_nodes: np.ndarray) -> float:
         """max |g| (mm/s) over all constrained nodes, all ranks."""
         worst = 0.0
-        for idx, normal, velocity, _, _, closing in self._terms():
-            if idx.size:
+        for idx, normal, velocity, multiplier, _, closing in self._terms():
+            if idx.size and multiplier is not None:
                 g = self._gap_rate(u_nodes[idx] - velocity, normal, closing)
                 worst = max(worst, float(np.max(np.abs(g))))
         return self.fe_mesh.comm.allreduce(worst, op=MPI.MAX)

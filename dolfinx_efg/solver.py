@@ -135,6 +135,8 @@ class SolverSettings:
     contact_tolerance: float = 1e-4
     #: Free nodes that would pass into a die during a step close their gap in it (module doc).
     capture_step_control: bool = True
+    #: FE nodes on flat (axis-aligned) dies and symmetry planes: exact normal constraint (module doc).
+    exact_straight_constraints: bool = True
     #: Limiting-rate ratios below this are reached by continuation (see :meth:`RigidPlasticSolver.newton`).
     continuation_ratio: float = 1e-2
 
@@ -242,6 +244,10 @@ class RigidPlasticSolver:
         self.rank_one_weight = 1.0   # of the Newton tangent; see newton()
         self._step_dt = None         # length of the step being solved (s); None: explicit hardening
         self._explicit_hardening_steps = 0   # steps left with explicit hardening (after a conversion)
+        self._eliminate = True               # row elimination of exact constraints in Newton (off for checks)
+        self._exact_dofs = np.zeros(0, dtype=np.int32)
+        self._exact_values = np.zeros(0)
+        self._exact_reactions = None
         #: beta (MPa s) of the kernels' strain-rate-gradient stabilisation of meshless cells.
         self.efg_stabilization = self.settings.efg_stabilization * self.reference_stress / self.reference_rate
         edges = discretization.boundary_edges[discretization.boundary_edge_owned]
@@ -267,6 +273,7 @@ class RigidPlasticSolver:
         tolerance = self.settings.contact_tolerance * self.cell_size
         contact = ContactManager(self.disc, dies, planes, self.axisymmetric, tolerance)
         contact.set_penalty(self.alpha, self.disc.coordinates(), self.cell_size, self.settings.contact_penalty)
+        contact.exact_nodes = self.settings.exact_straight_constraints
         return contact
 
     def _setup_discretization(self, disc, strain_fe=None, strain_custom=None, u_fe=None, u_extra=None):
@@ -726,6 +733,13 @@ class RigidPlasticSolver:
             residuals, tangents = self.disc.expand(residuals), self.disc.expand(tangents, matrix=True)
         self.system.add_vector_entries(self.b, residuals)
         self.b.assemble()
+        if self._eliminate and self.contact.exact_nodes:
+            # Exact constraints: the dof is prescribed, its residual row is the die's
+            # reaction (kept for the release test and the load), then eliminated.
+            owned = self.b.getArray()
+            self._exact_reactions = np.zeros(owned.size)
+            self._exact_reactions[self._exact_dofs] = owned[self._exact_dofs]
+            owned[self._exact_dofs] = 0.0
         self._timers["assembly"] += time.perf_counter() - start
         return custom_tangents + tangents
 
@@ -733,6 +747,46 @@ class RigidPlasticSolver:
         start = time.perf_counter()
         self.system.assemble_matrix(self.A, self.fe_forms[2], tangents)
         self._timers["assembly"] += time.perf_counter() - start
+
+    def _apply_exact_constraints(self):
+        """Dofs and values of the exact normal constraints (:meth:`ContactManager.exact_constraints`)."""
+        self._exact_dofs = np.zeros(0, dtype=np.int32)
+        self._exact_values = np.zeros(0)
+        self._exact_reactions = None
+        if self.contact.exact_nodes:
+            self._exact_dofs, self._exact_values, _ = self.contact.exact_constraints()
+
+    def _exact_violation(self):
+        """max |prescribed - current| over the exact constraints' dofs, all ranks (mm/s)."""
+        if not self.contact.exact_nodes:
+            return 0.0
+        gap = self._exact_values - self.u.x.array[self._exact_dofs] if len(self._exact_dofs) else np.zeros(0)
+        return self.comm.allreduce(float(np.max(np.abs(gap), initial=0.0)), op=MPI.MAX)
+
+    def _eliminate_exact_constraints(self):
+        """Row and column elimination of the exact constraints in ``A du = b`` (collective).
+
+        The correction of a constrained dof is its remaining gap ``value - u``
+        (lifted into the other rows by PETSc's ``MatZeroRowsColumns``), zero
+        once it is met: a new contact or the first step's start is imposed
+        through the Newton step, not by setting the dof, which would leave a
+        one-cell boundary layer of huge rates (measured: 25 instead of 3
+        iterations in the first upsetting step).
+
+        Returns:
+            True if some constrained dof still had a gap (the step must be taken in full).
+        """
+        if not self.contact.exact_nodes:
+            return False
+        lift = self.du.duplicate()
+        lift.zeroEntries()
+        gap = self._exact_values - self.u.x.array[self._exact_dofs] if len(self._exact_dofs) else np.zeros(0)
+        if len(self._exact_dofs):
+            lift.getArray()[self._exact_dofs] = gap
+        self.A.zeroRowsColumnsLocal(self._exact_dofs, 1.0, lift, self.b)
+        scale = np.linalg.norm(self.reference_die.velocity)
+        return self.comm.allreduce(float(np.max(np.abs(gap), initial=0.0)), op=MPI.MAX) > \
+            self.settings.constraint_tolerance * scale
 
     def residual_and_tangent(self):
         """Total residual and Newton tangent at the current velocity.
@@ -742,9 +796,15 @@ class RigidPlasticSolver:
         """
         self.contact.prepare(self.disc.coordinates())
         self._set_rank_one_weight(1.0)
-        tangents = self._assemble_residual()
-        residual = self.b.copy()
-        self._assemble_matrix(tangents)
+        # Without elimination: the exact constraints' dofs keep their rows (the
+        # functional restricted to nothing), so that finite differences match.
+        self._eliminate = False
+        try:
+            tangents = self._assemble_residual()
+            residual = self.b.copy()
+            self._assemble_matrix(tangents)
+        finally:
+            self._eliminate = True
         return residual, self.A
 
     def set_velocity(self, owned_values):
@@ -814,6 +874,7 @@ class RigidPlasticSolver:
         s = self.settings
         speed = np.linalg.norm(self.reference_die.velocity)
         self.contact.prepare(self.disc.coordinates())
+        self._apply_exact_constraints()
         correction = np.inf
         self._set_rank_one_weight(1.0)
         residual_floor = 0.0
@@ -831,15 +892,16 @@ class RigidPlasticSolver:
             if not np.isfinite(residual_norm):
                 raise _StepFailed("non-finite residual")
             u_nodes = self._u_contact()
-            violation = self.contact.constraint_violation(u_nodes)
+            violation = max(self.contact.constraint_violation(u_nodes), self._exact_violation())
             converged = (correction <= s.velocity_tolerance * speed
                          and residual_norm <= max(s.residual_tolerance * max(self.internal_norm, 1e-300),
                                                   residual_floor)
                          and violation <= s.constraint_tolerance * speed)
             if converged:
-                reactions = self.contact.die_node_forces(u_nodes)
+                reactions = self.contact.die_node_forces(u_nodes, self._exact_reactions)
                 if self.contact.release_tensile(reactions):
                     self.contact.prepare(self.disc.coordinates())
+                    self._apply_exact_constraints()
                     correction = np.inf
                     budget_end = iteration + s.max_iterations
                     continue
@@ -847,6 +909,7 @@ class RigidPlasticSolver:
             self._assemble_matrix(tangents)
             residual_floor = self._residual_round_off()
             self.b.scale(-1.0)
+            lifted = self._eliminate_exact_constraints()
             start = time.perf_counter()
             self.ksp.setOperators(self.A)
             self.ksp.solve(self.b, self.du)
@@ -855,7 +918,14 @@ class RigidPlasticSolver:
             if reason < 0:
                 raise _StepFailed(f"linear solve failed (PETSc reason {reason}): singular tangent; "
                                   "is the billet held by dies or symmetry planes?")
-            step = self._line_search()
+            if lifted:
+                # The step imposes the exact constraints' values: not a descent direction
+                # of the functional on its own; taken in full, as a lifting solve (the
+                # constrained dofs are then met exactly, the next steps search again).
+                self.set_velocity(self.get_velocity() + self.du.getArray(readonly=True))
+                step = 1.0
+            else:
+                step = self._line_search()
             # After a damped step take the secant matrix (theta = 0) for the next
             # direction: for nearly rate-independent material the exact tangent is
             # almost singular along the rate direction of plastic cells (eigenvalue

@@ -86,27 +86,31 @@ def test_scene_rejects_bad_method(capsys):
     assert "--method" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("module, stroke", [(demo_extrusion, 0.54), (demo_forging, 1.6)])
-def test_adaptive_scene_same_on_all_ranks_and_alone(module, stroke):
+@pytest.mark.parametrize("module, stroke, extra", [(demo_extrusion, 0.54, []), (demo_forging, 1.6, []),
+                                                   (demo_forging, 4.0, ["--refine"])])
+def test_adaptive_scene_same_on_all_ranks_and_alone(module, stroke, extra):
     """Short adaptive run on COMM_WORLD and on COMM_SELF: same loads (1e-6) and conversion events.
 
     The strokes take each scene through its first conversion (extrusion: ram fillet at
     0.27 mm and die fillet at 0.45 mm; forging: both punch fillets at 1.2 mm), where
     the DOLFINx mesh is rebuilt: what the rebuilt mesh's partition changes (vertex
     ownership, boundary and contact decisions, edge identities of the interference
-    test) must not change the answer.
+    test) must not change the answer. With ``--refine`` (forging to 4 mm: nodes inserted
+    at 1.2, 3.36 and 3.76 mm) the insertions must be the same too.
     """
     runs = []
     for comm in (MPI.COMM_WORLD, MPI.COMM_SELF):
-        args = module.parse_args(["--method", "adaptive", "--stroke", str(stroke), "--quiet", "--no-output-files"])
+        args = module.parse_args(["--method", "adaptive", "--stroke", str(stroke), "--quiet", "--no-output-files"]
+                                 + extra)
         _, solver = module.build_model(args, comm)
         summary, strokes, loads = forming_scene.run_scene(module.__name__, args, solver, ())
         events = [(round(e["stroke_mm"], 9), e["cells_converted"], e["efg_nodes"], e["interface_cells"],
                    e["background_cells"]) for e in summary["conversions"]]
+        events += [(round(e["stroke_mm"], 9), e["nodes_inserted"], e["efg_nodes"]) for e in summary["refinements"]]
         runs.append((strokes, loads, events, summary["stopped_by"]))
     (s_all, l_all, e_all, stop_all), (s_one, l_one, e_one, stop_one) = runs
     assert stop_all is None and stop_one is None
-    assert len(e_all) >= 1
+    assert len(e_all) >= (4 if extra else 1)
     assert e_all == e_one
     assert s_all.shape == s_one.shape and np.array_equal(s_all, s_one)
     assert np.max(np.abs(l_all / l_one - 1.0)) <= 1e-6

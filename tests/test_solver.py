@@ -35,7 +35,10 @@ def test_tangent_matches_finite_differences(axisymmetric):
     dv.setArray(direction[: solver.fe_mesh.n_owned].ravel())
     J_dv = solver.system.create_vector()
     A.mult(dv, J_dv)
-    h = 1e-6
+    # The flat dies and the plane are exact constraints (no penalty rows, which are
+    # linear and dominated J dv before): h balances truncation (1.6e-5 at h = 1e-4)
+    # and round-off (5.5e-5 at 1e-7).
+    h = 1e-5
     differences = []
     for sign in (1.0, -1.0):
         solver.u.x.array[:] = (velocity + sign * h * direction).ravel()
@@ -283,3 +286,28 @@ def test_secant_after_damped_steps_same_solution_fewer_iterations():
     assert runs["adaptive"][0] < runs["newton"][0]
     with pytest.raises(ValueError, match="tangent"):
         de.SolverSettings(tangent="secant")
+
+
+@pytest.mark.parametrize("friction", [0.0, 0.3])
+def test_exact_straight_constraints_match_the_augmented_lagrangian(friction):
+    """FE nodes on flat dies and the symmetry line: eliminated rows give the augmented
+    Lagrangian's loads, hold v_y = V_y exactly, and need no more Newton iterations."""
+    runs = {}
+    for exact in (False, True):
+        billet = de.rectangular_billet(40.0, 40.0, 10, 10)
+        dies = [de.flat_die("top", 40.0, "down", (0.0, -1.0), friction), de.flat_die("bottom", 0.0, "up", friction=friction)]
+        solver = de.RigidPlasticSolver(de.FEMesh(billet.mesh), de.PowerLaw(68.9, 0.1), dies,
+                                       [de.SymmetryPlane("centre", (20.0, 0.0), (1.0, 0.0))],
+                                       settings=de.SolverSettings(exact_straight_constraints=exact))
+        solver.run(8.0, 0.8)
+        runs[exact] = solver
+    loads = {k: np.array([r.load for r in s.history]) for k, s in runs.items()}
+    assert np.max(np.abs(loads[True] / loads[False] - 1.0)) < 1e-6
+    solver = runs[True]
+    top = solver.contact.die_active[0] & solver.contact.owned
+    assert solver.comm.allreduce(int(top.sum()), op=MPI.SUM) >= 11
+    v = solver._u_nodes()
+    assert np.all(v[top, 1] == -1.0)                  # prescribed, not approached
+    dofs, values, _ = solver.contact.exact_constraints()
+    assert solver.comm.allreduce(len(dofs), op=MPI.SUM) > 0
+    assert runs[True].total_iterations <= runs[False].total_iterations
