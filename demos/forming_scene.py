@@ -51,6 +51,8 @@ def add_common_arguments(parser, stroke, step, friction=0.3):
     parser.add_argument("--max-boxes", type=int, default=2,
                         help="most bounding boxes per conversion event (2: the paper's 3 x 3 rule; more "
                              "applies the rule again inside each box)")
+    parser.add_argument("--box-margin", type=float, default=0.0,
+                        help="widen each conversion box by this many cell sizes (0: the paper's boxes)")
     parser.add_argument("--refine", action="store_true",
                         help="switch boundary node refinement on (off by default: forging takes 1.8x "
                              "the wall time with it)")
@@ -70,6 +72,8 @@ def check_common_arguments(parser, args):
         args.criteria = ConversionCriteria(args.min_angle, args.max_angle, args.max_aspect, args.max_interference)
     except ValueError as error:
         parser.error(f"conversion limits: {error}")
+    if not (np.isfinite(args.box_margin) and args.box_margin >= 0.0):
+        parser.error(f"--box-margin must be >= 0 (cell sizes), got {args.box_margin}")
     if args.max_boxes < 1:
         parser.error(f"--max-boxes must be >= 1, got {args.max_boxes}")
     args.refinement = None
@@ -109,7 +113,8 @@ def run_scene(name, args, solver, snapshots, extra_summary=None, after_step=None
     start = time.perf_counter()
     volume_initial = solver.volume()
     monitor = AdaptiveConversion(solver, args.criteria, args.alpha_scale, args.quadrature_degree,
-                                 getattr(args, "refinement", None), max_boxes=getattr(args, "max_boxes", 2)) \
+                                 getattr(args, "refinement", None), max_boxes=getattr(args, "max_boxes", 2),
+                                 box_margin=getattr(args, "box_margin", 0.0)) \
         if args.method == "adaptive" else None
     series = None
     write_files = args.out is not None and not args.no_output_files

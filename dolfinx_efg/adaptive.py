@@ -45,15 +45,24 @@ class AdaptiveConversion:
         max_boxes: most bounding boxes per event (2: the paper's 3 x 3 rule;
             more applies the rule again inside each box, see
             :func:`dolfinx_efg.regions.bounding_boxes`).
+        box_margin: the boxes are widened on every side by this many cell
+            sizes (the solver's ``cell_size``, mm) before the centroid test (0: the
+            paper's boxes barely enclosing the distorted cells' nodes). A larger
+            EFG patch lets the meshless field relax away from the die corner:
+            measured in the forging scene, adaptive against ``fe`` at 9.6 mm +12 %
+            with margin 0, +2.4 % with margin 1 (see the README).
     """
 
     def __init__(self, solver, criteria=None, alpha_scale=None, quadrature_degree=None,
-                 refinement=None, max_boxes=2):
+                 refinement=None, max_boxes=2, box_margin=0.0):
         self.solver = solver
         self.refinement = refinement
         if int(max_boxes) != max_boxes or max_boxes < 1:
             raise ValueError(f"max_boxes must be an integer >= 1, got {max_boxes!r}")
+        if not (np.isfinite(box_margin) and box_margin >= 0.0):
+            raise ValueError(f"box_margin must be a finite number >= 0 (cell sizes), got {box_margin!r}")
         self.max_boxes = int(max_boxes)
+        self.box_margin = float(box_margin)
         # Reference positions of the view's nodes (original lengths of EFG segments).
         self._x0 = solver.disc.coordinates()
         self._x0_disc = solver.disc
@@ -143,6 +152,8 @@ class AdaptiveConversion:
         corners = np.vstack(comm.allgather(x[owned_cells[mask]].reshape(-1, 2)))
         n = len(corners) // 4
         boxes = bounding_boxes(corners, np.ones(n, bool), np.arange(4 * n).reshape(n, 4), max_boxes=self.max_boxes)
+        pad = self.box_margin * solver.cell_size
+        boxes = [(x0 - pad, y0 - pad, x1 + pad, y1 + pad) for x0, y0, x1, y1 in boxes]
         converting = cells_in_boxes(x, owned_cells, boxes)
         old = solver.disc
         event = solver.convert(converting, self.alpha_scale, self.quadrature_degree)

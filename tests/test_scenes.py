@@ -136,3 +136,20 @@ def test_meshless_contact_rows_average_only_over_straight_die_parts():
     mask = solver._constrained_edges()
     assert not mask[top[0]]
     assert np.all(mask[top[1:]] | np.any(edges[top[1:]] == b, axis=1))
+
+
+def test_box_margin_widens_the_conversion_boxes():
+    """--box-margin M widens each box by M cell sizes: the first forging event converts
+    more cells, every one of them with its centroid in a widened box."""
+    events = {}
+    for margin in (0.0, 1.0):
+        summary, _, _ = demo_forging.main(["--method", "adaptive", "--stroke", "1.6", "--quiet", "--no-output-files",
+                                           "--box-margin", str(margin)])
+        events[margin] = summary["conversions"][0]
+    narrow, wide = events[0.0], events[1.0]
+    assert narrow["stroke_mm"] == wide["stroke_mm"]
+    for a, b in zip(sorted(narrow["boxes"]), sorted(wide["boxes"])):
+        assert np.allclose(np.subtract(b, a), [-2.0, -2.0, 2.0, 2.0])   # one 2 mm cell on every side
+    assert wide["cells_converted"] > narrow["cells_converted"]
+    with pytest.raises(SystemExit):
+        demo_forging.parse_args(["--box-margin", "-1"])
