@@ -127,8 +127,9 @@ class ContactManager:
         # Exact (eliminated) normal constraints of FE nodes on axis-aligned straight
         # dies and planes (exact_constraints); the solver switches them on.
         self.exact_nodes = False
-        self._die_axis = [_axis_of(die.profile[0].closest(np.zeros((1, 2)))[1][0]) if die.straight else None
-                          for die in self.dies]
+        self._straight_normal = [die.profile[0].closest(np.zeros((1, 2)))[1][0].copy() if die.straight else None
+                                 for die in self.dies]
+        self._die_axis = [None if n is None else _axis_of(n) for n in self._straight_normal]
         self._plane_axis = [_axis_of(plane.normal) for plane in self.planes]
         self.kappa = np.zeros(n)
         self.shear_yield = np.zeros(n)
@@ -262,8 +263,8 @@ class ContactManager:
             idx = np.flatnonzero(self.die_active[k])
             if idx.size == 0:
                 continue
-            if die.straight:
-                self.die_normal[k][idx] = die.profile[0].closest(np.zeros((1, 2)))[1]
+            if self._straight_normal[k] is not None:
+                self.die_normal[k][idx] = self._straight_normal[k]
             else:
                 self.die_normal[k][idx] = die.closest(x[idx])[2]
 
@@ -578,14 +579,14 @@ class ContactManager:
         Args:
             reactions: as for :meth:`release_tensile`.
         """
-        forces = []
+        local = np.zeros((len(self.dies), 2))
         for k in range(len(self.dies)):
-            idx = np.flatnonzero(self.die_active[k] & self.owned)
             r = reactions[k] if isinstance(reactions, list) else reactions
-            local = r[idx].sum(axis=0) if idx.size else np.zeros(2)
-            forces.append(self.fe_mesh.comm.allreduce(local, op=MPI.SUM))
-        return forces
+            local[k] = r[self.die_active[k] & self.owned].sum(axis=0)
+        self.fe_mesh.comm.Allreduce(MPI.IN_PLACE, local, op=MPI.SUM)     # one reduction for all dies
+        return list(local)
 
     def active_counts(self) -> list:
-        return [self.fe_mesh.comm.allreduce(int(np.count_nonzero(a & self.owned)), op=MPI.SUM)
-                for a in self.die_active]
+        counts = np.array([np.count_nonzero(a & self.owned) for a in self.die_active], dtype=np.int64)
+        self.fe_mesh.comm.Allreduce(MPI.IN_PLACE, counts, op=MPI.SUM)
+        return [int(c) for c in counts]

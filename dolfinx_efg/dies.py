@@ -152,6 +152,11 @@ class RigidDie:
         """
         shift = self.displacement if displacement is None else np.asarray(displacement, float)
         local = np.asarray(points, float).reshape(-1, 2) - shift
+        if len(self.profile) == 1:
+            # One part (flat dies): no comparison between parts (called every step).
+            point, normal = self.profile[0].closest(local)
+            signed = np.einsum("ij,ij->i", local - point, normal)
+            return signed, point + shift, normal
         best_dist = np.full(len(local), np.inf)
         best_point = np.zeros_like(local)
         best_normal = np.zeros_like(local)

@@ -248,6 +248,7 @@ class RigidPlasticSolver:
         self._exact_dofs = np.zeros(0, dtype=np.int32)
         self._exact_values = np.zeros(0)
         self._exact_reactions = None
+        self._lift = self._lift_of = None     # lifting vector of the elimination (per PETSc system)
         #: beta (MPa s) of the kernels' strain-rate-gradient stabilisation of meshless cells.
         self.efg_stabilization = self.settings.efg_stabilization * self.reference_stress / self.reference_rate
         edges = discretization.boundary_edges[discretization.boundary_edge_owned]
@@ -778,7 +779,9 @@ class RigidPlasticSolver:
         """
         if not self.contact.exact_nodes:
             return False
-        lift = self.du.duplicate()
+        if self._lift is None or self._lift_of is not self.du:      # one per PETSc system
+            self._lift, self._lift_of = self.du.duplicate(), self.du
+        lift = self._lift
         lift.zeroEntries()
         gap = self._exact_values - self.u.x.array[self._exact_dofs] if len(self._exact_dofs) else np.zeros(0)
         if len(self._exact_dofs):
@@ -877,7 +880,7 @@ class RigidPlasticSolver:
         self._apply_exact_constraints()
         correction = np.inf
         self._set_rank_one_weight(1.0)
-        residual_floor = 0.0
+        have_matrix = False
         # The budget of max_iterations counts from the last contact release: a release
         # changes the problem, and its Newton restarts near the solution of the last
         # one. (One budget for both made the full-EFG extrusion's first step fail on 2
@@ -894,9 +897,9 @@ class RigidPlasticSolver:
             u_nodes = self._u_contact()
             violation = max(self.contact.constraint_violation(u_nodes), self._exact_violation())
             converged = (correction <= s.velocity_tolerance * speed
-                         and residual_norm <= max(s.residual_tolerance * max(self.internal_norm, 1e-300),
-                                                  residual_floor)
-                         and violation <= s.constraint_tolerance * speed)
+                         and violation <= s.constraint_tolerance * speed
+                         and (residual_norm <= s.residual_tolerance * max(self.internal_norm, 1e-300)
+                              or (have_matrix and residual_norm <= self._residual_round_off())))
             if converged:
                 reactions = self.contact.die_node_forces(u_nodes, self._exact_reactions)
                 if self.contact.release_tensile(reactions):
@@ -907,7 +910,7 @@ class RigidPlasticSolver:
                     continue
                 return iteration - 1, reactions
             self._assemble_matrix(tangents)
-            residual_floor = self._residual_round_off()
+            have_matrix = True       # the round-off floor of the next test uses this matrix
             self.b.scale(-1.0)
             lifted = self._eliminate_exact_constraints()
             start = time.perf_counter()
@@ -989,12 +992,13 @@ class RigidPlasticSolver:
         raise _StepFailed("line search found no decrease of the functional along the Newton direction")
 
     # -- stepping ----------------------------------------------------------------
-    def _solve_at(self, x, strain_fe, strain_custom, displacement_dies):
+    def _solve_at(self, x, displacement_dies):
+        """Solve at configuration ``x`` with the dies at ``displacement_dies`` (the
+        hardening of the step is set by :meth:`prepare_step_state`)."""
         for die, d in zip(self.contact.dies, displacement_dies):
             die.displacement = d
         self.disc.set_coordinates(x)
         self.contact.update_normals(x)
-        self._set_hardening(strain_fe, strain_custom)
         if self.disc.has_custom:
             start = time.perf_counter()
             self.disc.update(constrained_edges=self._constrained_edges())
@@ -1057,7 +1061,7 @@ class RigidPlasticSolver:
         strain_fe0, strain_custom0 = strain0
         self._step_dt = dt
         self.prepare_step_state()
-        iterations, reactions = self._solve_at(x0, strain_fe0, strain_custom0, d0)
+        iterations, reactions = self._solve_at(x0, d0)
         solved, (v, rate_fe, rate_custom) = self._step_motion(dt)
         d1 = [d + dt * die.velocity for die, d in zip(dies, d0)]
         forces = self.contact.die_forces(reactions)
@@ -1072,7 +1076,7 @@ class RigidPlasticSolver:
                 if not added:
                     break
                 in_contact = activity if in_contact is None else in_contact
-                more, reactions = self._solve_at(x0, strain_fe0, strain_custom0, d0)
+                more, reactions = self._solve_at(x0, d0)
                 iterations += more
                 solved, (v, rate_fe, rate_custom) = self._step_motion(dt)
             if in_contact is not None:
