@@ -87,13 +87,18 @@ class PlainUpsetting:
         quadrature = ufl.FiniteElement("Quadrature", mesh.ufl_cell(), PLASTIC_DEGREE, quad_scheme="default")
         Q = dolfinx.fem.FunctionSpace(mesh, quadrature)
         self.hardening = dolfinx.fem.Function(Q)
+        self.hardening_slope = dolfinx.fem.Function(Q)     # b of the implicit hardening (0: explicit)
         penalty = dolfinx.fem.Constant(mesh, s.penalty * sigma_ref / rate_ref)              # MPa s
         rate0 = dolfinx.fem.Constant(mesh, s.limiting_rate_ratio * rate_ref)               # 1/s
         u, v, du = self.u, ufl.TestFunction(V), ufl.TrialFunction(V)
         eps = ufl.sym(ufl.grad(u))
         rate2 = 2.0 / 3.0 * ufl.inner(eps, eps)
         m = MATERIAL.rate_sensitivity
-        psi = self.hardening * (rate2 + rate0 ** 2) ** ((m + 1.0) / 2.0) / (m + 1.0)
+        # Flow stress (a + b rate) rate^m: the plugin's implicit hardening (SolverSettings.
+        # implicit_hardening; b = 0 gives the explicit h(eps_n) rate^m), the same potential.
+        regularised2 = rate2 + rate0 ** 2
+        psi = (self.hardening * regularised2 ** ((m + 1.0) / 2.0) / (m + 1.0)
+               + self.hardening_slope * regularised2 ** ((m + 2.0) / 2.0) / (m + 2.0))
         plastic = psi * ufl.dx(metadata={"quadrature_degree": PLASTIC_DEGREE})
         volume = 0.5 * penalty * ufl.tr(eps) ** 2 * ufl.dx(metadata={"quadrature_degree": REDUCED_DEGREE})
         residuals = [ufl.derivative(plastic, u, v), ufl.derivative(volume, u, v)]
@@ -108,6 +113,8 @@ class PlainUpsetting:
         self.cells = np.arange(n_cells, dtype=np.int32)
         self.qp_dofs = Q.dofmap.list.array.reshape(-1, len(points))[:n_cells]
         self.strain = np.zeros((n_cells, len(points)))
+        self.rate = np.full((n_cells, len(points)), rate_ref)   # last step's rate (implicit hardening)
+        self.limiting_rate = s.limiting_rate_ratio * rate_ref
 
         # Dirichlet conditions: v_y on the dies, v_x on the centre line.
         fdim = mesh.topology.dim - 1
@@ -238,11 +245,26 @@ class PlainUpsetting:
             step *= 0.5
         raise RuntimeError("plain solver: line search found no decrease")
 
+    def _hardening_coefficients(self, dt):
+        """(a, b) of the flow stress ``(a + b rate) rate^m``: the rule of the plugin's
+        ``RigidPlasticSolver._hardening_coefficients`` (secant slope over the step's
+        increment at the last rate, capped; explicit at the first step or when off)."""
+        h = MATERIAL.hardening(self.strain)
+        if not self.settings.implicit_hardening or not self.loads:
+            return h, np.zeros_like(h)
+        span = np.maximum(self.rate, self.rate_ref)
+        b = (MATERIAL.hardening(self.strain + dt * span) - h) / span
+        b = np.clip(b, 0.0, 0.5 * h / np.maximum(self.rate, self.limiting_rate))
+        return h - b * np.maximum(self.rate, self.limiting_rate), b
+
     def advance(self, dt: float):
         """One step of ``dt`` seconds: solve, then move nodes and strains (AB2, Euler first)."""
-        self.hardening.x.array[self.qp_dofs.ravel()] = MATERIAL.hardening(self.strain).ravel()
+        a, b = self._hardening_coefficients(dt)
+        self.hardening.x.array[self.qp_dofs.ravel()] = a.ravel()
+        self.hardening_slope.x.array[self.qp_dofs.ravel()] = b.ravel()
         iterations, load = self.newton()
         rate = self.rate_expression.eval(self.cells).reshape(self.strain.shape)
+        self.rate = rate.copy()
         v = self.u.x.array.reshape(-1, 2).copy()
         previous, self._previous = self._previous, (v.copy(), rate.copy(), dt)
         if self.settings.time_integration == "ab2" and previous is not None:
@@ -296,9 +318,12 @@ def exact_load(stroke):
 
 
 def matching_settings(time_integration="ab2"):
-    """Plugin settings whose algorithm is the plain solver's: exact Newton tangent and the
-    flow stress at the step's start (explicit hardening), as the plain solver implements."""
-    return de.SolverSettings(time_integration=time_integration, implicit_hardening=False, tangent="newton")
+    """Plugin settings whose algorithm is the plain solver's: exact Newton tangent (the plain
+    solver has no secant switch) and the plugin's default implicit hardening, which the
+    plain solver implements too. (With explicit hardening in both, round-off differences
+    of the two codes grow x10 per step along the billet's shear mechanisms: 7e-13 -> 1.4e-7
+    in the velocity by step 6, measured, and the Newton counts part at the tolerance.)"""
+    return de.SolverSettings(time_integration=time_integration, implicit_hardening=True, tangent="newton")
 
 
 def measure(cells, stroke, step, repeats, comm=MPI.COMM_WORLD, time_integration="ab2"):

@@ -176,14 +176,15 @@ class ContactManager:
             self._gap_after_capture[k][:] = np.nan
             self._gap_after_capture[k][candidates] = gap
             touching = gap < self.tolerance
-            new = candidates[touching & ~active[candidates]]
-            self.die_multiplier[k][new] = 0.0
-            active[candidates[touching]] = True
+            was = active[candidates]
+            self.die_multiplier[k][candidates[touching & ~was]] = 0.0
+            on = was | touching
+            active[candidates] = on
             # Put every contact node on the die surface (corrects penetration of new
             # contacts and the round-off drift of old ones along curved dies).
-            on = active[candidates]
-            x[candidates[on]] = closest[on]
-            self.die_normal[k][candidates[on]] = normal[on]
+            contact = candidates[on]
+            x[contact] = closest[on]
+            self.die_normal[k][contact] = normal[on]
         # Symmetry-plane nodes stay on their plane (meshless nodes move with the
         # interpolated velocity, whose normal part is zero only on average).
         for plane, on in zip(self.planes, self.plane_nodes):
@@ -216,12 +217,12 @@ class ContactManager:
         """
         added, activity = 0, 0.0
         boundary = self.boundary_nodes & self.owned
-        travel = np.linalg.norm(x1 - x0, axis=1)
         for k, die in enumerate(self.dies):
             free = np.flatnonzero(boundary & ~self.die_active[k])
             # The signed distance is 1-Lipschitz in the point and in the die's
             # translation: a node whose gap exceeds both travels cannot reach it.
-            reach = travel[free] + np.linalg.norm(displacements1[k] - displacements0[k]) + self.tolerance
+            reach = (np.linalg.norm(x1[free] - x0[free], axis=1)
+                     + np.linalg.norm(displacements1[k] - displacements0[k]) + self.tolerance)
             gap_start = self._gap_after_capture[k][free]
             free = free[~(gap_start > reach)]            # unknown (NaN) gaps stay
             if len(free) == 0:
@@ -357,6 +358,11 @@ class ContactManager:
                               velocity[axis] - normal[is_exact, axis] * (0.0 if closing_idx is None
                                                                           else closing_idx[is_exact])))
             self._sets, self._term_set, self._exact = sets, owner, exact
+            # Global count of augmented-Lagrangian nodes: without any, the violation and
+            # multiplier updates need no reduction. (Every rank rebuilds the sets at the
+            # same call: the state changes that drop them are collective.)
+            n_al = sum(t[0].size for t, k in zip(sets, owner) if k >= 0)
+            self._n_al_global = self.fe_mesh.comm.allreduce(n_al, op=MPI.SUM)
         multipliers = self.die_multiplier + self.plane_multiplier
         return [(idx, normal, velocity, multipliers[k] if k >= 0 else None, friction, closing)
                 for (idx, normal, velocity, friction, closing), k in zip(self._sets, self._term_set)]
@@ -489,7 +495,10 @@ class ContactManager:
         """
         worst = 0.0
         gaps = []
-        for idx, normal, velocity, multiplier, _, closing in self._terms():
+        terms = self._terms()
+        if self._n_al_global == 0:
+            return 0.0
+        for idx, normal, velocity, multiplier, _, closing in terms:
             if multiplier is None:
                 continue
             gap_rate = self._gap_rate(u_nodes[idx] - velocity, normal, closing)
@@ -505,7 +514,10 @@ class ContactManager:
     def constraint_violation(self, u_nodes: np.ndarray) -> float:
         """max |g| (mm/s) over all constrained nodes, all ranks."""
         worst = 0.0
-        for idx, normal, velocity, multiplier, _, closing in self._terms():
+        terms = self._terms()
+        if self._n_al_global == 0:
+            return 0.0
+        for idx, normal, velocity, multiplier, _, closing in terms:
             if idx.size and multiplier is not None:
                 g = self._gap_rate(u_nodes[idx] - velocity, normal, closing)
                 worst = max(worst, float(np.max(np.abs(g))))

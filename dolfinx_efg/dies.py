@@ -129,6 +129,13 @@ class RigidDie:
         if self.velocity.shape != (2,) or not np.all(np.isfinite(self.velocity)):
             raise ValueError(f"velocity of die {self.name!r} must be two finite numbers (mm/s)")
         self.displacement = np.asarray(self.displacement, dtype=float).copy()
+        self._line = None
+        if self.straight:
+            start, end = self.profile[0].end_points()
+            d = end - start
+            if d @ d <= 0.0:
+                raise ValueError(f"die segment {self.profile[0]} has zero length")
+            self._line = (start, d, float(d @ d), np.array([-d[1], d[0]]) / np.linalg.norm(d))
         for first, second in zip(self.profile[:-1], self.profile[1:]):
             if np.linalg.norm(first.end_points()[1] - second.end_points()[0]) > 1e-9:
                 raise ValueError(f"profile of die {self.name!r} is not a connected chain at "
@@ -152,11 +159,12 @@ class RigidDie:
         """
         shift = self.displacement if displacement is None else np.asarray(displacement, float)
         local = np.asarray(points, float).reshape(-1, 2) - shift
-        if len(self.profile) == 1:
-            # One part (flat dies): no comparison between parts (called every step).
-            point, normal = self.profile[0].closest(local)
-            signed = np.einsum("ij,ij->i", local - point, normal)
-            return signed, point + shift, normal
+        if self._line is not None:
+            # One straight segment (flat dies, called every step): closed form.
+            a, d, length2, normal = self._line
+            s = np.clip(((local - a) @ d) / length2, 0.0, 1.0)
+            point = a + s[:, None] * d
+            return (local - point) @ normal, point + shift, np.broadcast_to(normal, point.shape)
         best_dist = np.full(len(local), np.inf)
         best_point = np.zeros_like(local)
         best_normal = np.zeros_like(local)

@@ -249,6 +249,7 @@ class RigidPlasticSolver:
         self._exact_values = np.zeros(0)
         self._exact_reactions = None
         self._lift = self._lift_of = None     # lifting vector of the elimination (per PETSc system)
+        self._exact_gap = None
         #: beta (MPa s) of the kernels' strain-rate-gradient stabilisation of meshless cells.
         self.efg_stabilization = self.settings.efg_stabilization * self.reference_stress / self.reference_rate
         edges = discretization.boundary_edges[discretization.boundary_edge_owned]
@@ -754,13 +755,20 @@ class RigidPlasticSolver:
         self._exact_dofs = np.zeros(0, dtype=np.int32)
         self._exact_values = np.zeros(0)
         self._exact_reactions = None
+        self._exact_gap = None             # unknown until the next elimination
         if self.contact.exact_nodes:
             self._exact_dofs, self._exact_values, _ = self.contact.exact_constraints()
 
     def _exact_violation(self):
-        """max |prescribed - current| over the exact constraints' dofs, all ranks (mm/s)."""
+        """max |prescribed - current| over the exact constraints' dofs, all ranks (mm/s).
+
+        Known without a reduction after an elimination: a lifted step is taken in
+        full and meets the values (0), otherwise the dofs did not move.
+        """
         if not self.contact.exact_nodes:
             return 0.0
+        if self._exact_gap is not None:
+            return self._exact_gap
         gap = self._exact_values - self.u.x.array[self._exact_dofs] if len(self._exact_dofs) else np.zeros(0)
         return self.comm.allreduce(float(np.max(np.abs(gap), initial=0.0)), op=MPI.MAX)
 
@@ -787,9 +795,10 @@ class RigidPlasticSolver:
         if len(self._exact_dofs):
             lift.getArray()[self._exact_dofs] = gap
         self.A.zeroRowsColumnsLocal(self._exact_dofs, 1.0, lift, self.b)
-        scale = np.linalg.norm(self.reference_die.velocity)
-        return self.comm.allreduce(float(np.max(np.abs(gap), initial=0.0)), op=MPI.MAX) > \
-            self.settings.constraint_tolerance * scale
+        worst = self.comm.allreduce(float(np.max(np.abs(gap), initial=0.0)), op=MPI.MAX)
+        lifted = worst > self.settings.constraint_tolerance * np.linalg.norm(self.reference_die.velocity)
+        self._exact_gap = 0.0 if lifted else worst
+        return lifted
 
     def residual_and_tangent(self):
         """Total residual and Newton tangent at the current velocity.
@@ -994,10 +1003,10 @@ class RigidPlasticSolver:
     # -- stepping ----------------------------------------------------------------
     def _solve_at(self, x, displacement_dies):
         """Solve at configuration ``x`` with the dies at ``displacement_dies`` (the
-        hardening of the step is set by :meth:`prepare_step_state`)."""
+        hardening of the step is set by :meth:`prepare_step_state`). The nodes are at
+        ``x`` already: the step's start, or restored there by a cut-back."""
         for die, d in zip(self.contact.dies, displacement_dies):
             die.displacement = d
-        self.disc.set_coordinates(x)
         self.contact.update_normals(x)
         if self.disc.has_custom:
             start = time.perf_counter()
@@ -1087,7 +1096,10 @@ class RigidPlasticSolver:
         x1 = x0 + dt * v
         for die, d in zip(dies, d1):
             die.displacement = d
-        self.disc.set_coordinates(x1)
+        if self.disc.efg is not None:
+            # EFG positions come from their owners (and dead FE twins from them): read back.
+            self.disc.set_coordinates(x1)
+            x1 = self.disc.coordinates()
         self.effective_strain = strain_fe0 + dt * rate_fe
         self.custom_strain = [a + dt * r for a, r in zip(strain_custom0, rate_custom)]
         self.effective_rate = solved[1]
@@ -1095,7 +1107,7 @@ class RigidPlasticSolver:
         self.time += dt
         # Nodes reaching a die become contact nodes (fold-over), put on the die surface.
         self.contact.end_gap_closing()
-        x1 = self.contact.capture(self.disc.coordinates())
+        x1 = self.contact.capture(x1)
         self.contact.refresh_active_ghosts()
         self.disc.set_coordinates(x1)
         self.total_iterations += iterations

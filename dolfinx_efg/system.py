@@ -195,13 +195,24 @@ class CoupledSystem:
                     blocks[a][1].insert(row, ex_cols)
         p11.insert_diagonal(np.arange(self.n_extra_local, dtype=np.int32))
         maps = [(self.fe_map, BS), (self.extra_map, BS)]
+        # Pure FE (nothing converted yet): the form's own block-size-2 pattern, so the
+        # matrix is the one DOLFINx would make (same layout and LU as a plain DOLFINx
+        # solver; a scalar nested pattern gave other round-off and, at the 1e-8
+        # velocity tolerance, an extra Newton iteration in 5 of 30 upsetting steps).
+        fe_only = self.V is not None and comm.allreduce(self.n_extra_local, op=MPI.MAX) == 0
         if self.V is None:
             self.pattern = self._extra_only_pattern()
+        elif fe_only:
+            self.pattern = p00
         else:
             self.pattern = _cpp.la.SparsityPattern(comm, [[p00, p01], [p10, p11]], [maps, maps],
                                                    [[BS, BS], [BS, BS]])
         self.pattern.assemble()
-        self.lgmap = PETSc.LGMap().create(self._local_to_global(), bsize=1, comm=comm)
+        local_to_global = self._local_to_global()
+        if fe_only:
+            self.lgmap = PETSc.LGMap().create(local_to_global[::BS] // BS, bsize=BS, comm=comm)
+        else:
+            self.lgmap = PETSc.LGMap().create(local_to_global, bsize=1, comm=comm)
         # Index sets of the FE and extra blocks in the combined local numbering.
         self.is_fe = PETSc.IS().createStride(BS * nfe, 0, 1, comm=PETSc.COMM_SELF)
         self.is_extra = PETSc.IS().createStride(BS * self.n_extra_local, BS * nfe, 1,
@@ -305,7 +316,7 @@ class CoupledSystem:
         """A vector with the combined layout (owned dofs only; LG map set)."""
         self._check_finalized()
         n = BS * (self.n_fe_owned + self.n_extra_owned)
-        b = PETSc.Vec().createMPI((n, self.global_size), comm=self.comm)
+        b = PETSc.Vec().createMPI((n, self.global_size), bsize=self.lgmap.getBlockSize(), comm=self.comm)
         b.setLGMap(self.lgmap)
         return b
 
