@@ -300,3 +300,19 @@ def test_adaptive_monitor_converts_barrelled_sides():
     # Measured -0.52 %: EFG nodes at the barrelled free sides lose volume (motion of the
     # Lagrangian background cells and fold-over snaps; issue 5 notes).
     assert abs(solver.volume() / volume0 - 1.0) < 1e-2
+
+
+def test_coupled_with_friction_follows_fe():
+    """m = 0.3, plane strain, central EFG box: the coupled load follows fe within 1 %
+    (the paper billets' 50 % runs: README, 0.80 % central and 0.99 % corner box)."""
+    coupled = coupled_solver(friction=0.3)
+    coupled.run(12.0, 0.4)
+    fe = de.FEMesh(de.rectangular_billet(40.0, 40.0, 10, 10).mesh)
+    reference = compression_solver(fe, 40.0, 0.3)
+    reference.run(12.0, 0.4)
+    loads = np.array([r.load for r in coupled.history])
+    expected = np.array([r.load for r in reference.history])
+    assert loads.shape == expected.shape
+    difference = np.max(np.abs(loads[1:] / expected[1:] - 1.0))
+    print("coupled vs fe, m = 0.3: max load difference", difference)
+    assert difference < 0.01
