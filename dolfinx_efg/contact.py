@@ -26,10 +26,20 @@ conditioning stays good. ``kappa = contact_penalty * alpha * w_I`` where
 ``alpha`` is the volumetric penalty and ``w_I`` the volume weight (1, or
 ``2 pi r_I`` in axisymmetry, r_I floored at half a cell).
 
+Exact constraints (``exact_nodes``, the solver's
+``SolverSettings.exact_straight_constraints``): an FE node on a straight die
+whose normal is a coordinate axis, or on an axis-aligned symmetry plane, has
+its normal condition on one dof; the solver eliminates that row and column
+(:meth:`ContactManager.exact_constraints`) and takes the die's reaction from
+the residual left there. Its friction stays a kernel term. Meshless nodes and
+curved dies keep the augmented Lagrangian.
+
 Release: a contact node whose normal reaction turns tensile leaves the die.
 Capture: any boundary node reaching a die (including free-side nodes folding
 over in upsetting with friction) becomes a contact node and is put back on the
-die surface.
+die surface. A free node whose motion over a step would end inside a die closes
+its gap in that step instead (:meth:`ContactManager.close_gaps`: target normal
+velocity ``-g0/dt``, the step solved again).
 
 Friction (Chen & Kobayashi): traction ``-m k (2/pi) arctan(|v_s|/u0) t`` on the
 relative slip velocity ``v_s``, ``k = sigma_bar/sqrt(3)``, lumped to nodes with
@@ -116,7 +126,7 @@ class ContactManager:
         # Gap closing (close_gaps): target closing rate g0/dt (mm/s) and friction activity.
         self.die_closing = [np.zeros(n) for _ in self.dies]
         self.die_activity = [np.ones(n) for _ in self.dies]
-        self._gap_after_capture = [np.full(n, np.nan) for _ in self.dies]
+        self._gap_at_step_start = [np.full(n, np.nan) for _ in self.dies]
         self.plane_nodes = []
         for plane in self.planes:
             on = np.abs((x - plane.point) @ plane.normal) < self.tolerance
@@ -173,8 +183,8 @@ class ContactManager:
             gap, closest, normal = die.closest(x[candidates])
             # Gaps at the step's end (the next step's start): close_gaps skips the
             # nodes that cannot reach the die in a step.
-            self._gap_after_capture[k][:] = np.nan
-            self._gap_after_capture[k][candidates] = gap
+            self._gap_at_step_start[k][:] = np.nan
+            self._gap_at_step_start[k][candidates] = gap
             touching = gap < self.tolerance
             was = active[candidates]
             self.die_multiplier[k][candidates[touching & ~was]] = 0.0
@@ -192,7 +202,7 @@ class ContactManager:
             x[on] -= offset[:, None] * plane.normal
         return x
 
-    def close_gaps(self, x0, x1, displacements0, displacements1, dt) -> int:
+    def close_gaps(self, x0, x1, displacements0, displacements1, dt):
         """Gap closing: free nodes passing into a die in a step close their gap in it (collective).
 
         A free boundary node whose motion over the step ends inside a die
@@ -213,9 +223,10 @@ class ContactManager:
             displacements0, displacements1: each die's displacement there (mm).
             dt: step (s).
         Returns:
-            (number of nodes added, their mean contact fraction), all ranks.
+            (nodes added per die, their mean contact fraction per die (0 where
+            none was added)), (n_dies,) arrays, all ranks.
         """
-        added, activity = 0, 0.0
+        counts = np.zeros((2, len(self.dies)))          # nodes added, sum of their fractions
         boundary = self.boundary_nodes & self.owned
         for k, die in enumerate(self.dies):
             free = np.flatnonzero(boundary & ~self.die_active[k])
@@ -223,7 +234,7 @@ class ContactManager:
             # translation: a node whose gap exceeds both travels cannot reach it.
             reach = (np.linalg.norm(x1[free] - x0[free], axis=1)
                      + np.linalg.norm(displacements1[k] - displacements0[k]) + self.tolerance)
-            gap_start = self._gap_after_capture[k][free]
+            gap_start = self._gap_at_step_start[k][free]
             free = free[~(gap_start > reach)]            # unknown (NaN) gaps stay
             if len(free) == 0:
                 continue
@@ -239,16 +250,15 @@ class ContactManager:
             self.die_normal[k][idx] = normal
             self.die_closing[k][idx] = gap0 / dt
             self.die_activity[k][idx] = -gap1 / (gap0 - gap1)
-            added += idx.size
-            activity += float(self.die_activity[k][idx].sum())
-        added = self.fe_mesh.comm.allreduce(added, op=MPI.SUM)
-        activity = self.fe_mesh.comm.allreduce(activity, op=MPI.SUM)
-        if added:
+            counts[:, k] = idx.size, self.die_activity[k][idx].sum()
+        self.fe_mesh.comm.Allreduce(MPI.IN_PLACE, counts, op=MPI.SUM)
+        added = counts[0].astype(np.int64)
+        if added.sum():
             self.refresh_active_ghosts()
             for k in range(len(self.dies)):
                 self.die_closing[k] = self.fe_mesh.owner_values(self.die_closing[k])
                 self.die_activity[k] = self.fe_mesh.owner_values(self.die_activity[k])
-        return added, activity / max(added, 1)
+        return added, counts[1] / np.maximum(counts[0], 1.0)
 
     def end_gap_closing(self):
         """After a step: nodes that closed their gap are ordinary contact nodes."""
@@ -330,8 +340,12 @@ class ContactManager:
         updated in place during the iterations).
         """
         if self._sets is None:
-            sets, owner, exact = [], [], []
+            sets, term_set, exact = [], [], []
             n_fe = getattr(self.fe_mesh, "n_fe_local", self.fe_mesh.n_local)
+            # A dof fixed by an earlier set stays with it: a node on two collinear dies
+            # (a straight die claims the nodes near its whole line) gives its reaction
+            # to one of them, the later one keeps an augmented-Lagrangian term.
+            taken = np.zeros(2 * self.fe_mesh.n_local, dtype=bool)
             constraint_sets = [(self.die_active[k] & self.owned, self.die_normal[k], die.velocity,
                                 self._friction[k], self.die_closing[k], self._die_axis[k])
                                for k, die in enumerate(self.dies)]
@@ -343,25 +357,26 @@ class ContactManager:
                     if normals is None else normals[idx]
                 is_exact = np.zeros(idx.size, dtype=bool)
                 if self.exact_nodes and axis is not None:
-                    is_exact = idx < n_fe
+                    is_exact = (idx < n_fe) & ~taken[2 * idx + axis]
+                    taken[2 * idx[is_exact] + axis] = True
                 closing_idx = None if closing is None else closing[idx]
                 al = ~is_exact
                 sets.append((idx[al], normal[al], velocity,
                              None if friction is None else friction[idx[al]],
                              None if closing_idx is None or not np.any(closing_idx[al]) else closing_idx[al]))
-                owner.append(k)
+                term_set.append(k)
                 if np.any(is_exact) and friction is not None:
                     sets.append((idx[is_exact], normal[is_exact], velocity, friction[idx[is_exact]], None))
-                    owner.append(-1 - k)        # friction-only term of set k
+                    term_set.append(-1 - k)     # friction-only term of set k
                 exact.append(None if not np.any(is_exact) else
                              (idx[is_exact], axis, normal[is_exact, axis],
                               velocity[axis] - normal[is_exact, axis] * (0.0 if closing_idx is None
                                                                           else closing_idx[is_exact])))
-            self._sets, self._term_set, self._exact = sets, owner, exact
+            self._sets, self._term_set, self._exact = sets, term_set, exact
             # Global count of augmented-Lagrangian nodes: without any, the violation and
             # multiplier updates need no reduction. (Every rank rebuilds the sets at the
             # same call: the state changes that drop them are collective.)
-            n_al = sum(t[0].size for t, k in zip(sets, owner) if k >= 0)
+            n_al = sum(t[0].size for t, k in zip(sets, term_set) if k >= 0)
             self._n_al_global = self.fe_mesh.comm.allreduce(n_al, op=MPI.SUM)
         multipliers = self.die_multiplier + self.plane_multiplier
         return [(idx, normal, velocity, multipliers[k] if k >= 0 else None, friction, closing)
@@ -379,7 +394,8 @@ class ContactManager:
 
         Returns:
             (local dof indices (2 node + axis) of owned FE nodes, prescribed values
-            (mm/s), per constraint set: None or (nodes, axis, normal sign)).
+            (mm/s), per constraint set: None or (nodes, axis, normal component
+            along the axis (+-1), prescribed values)). A dof appears once.
         """
         self._terms()
         dofs, values = [], []

@@ -39,6 +39,12 @@ fixed configuration, then moves the nodes (updated Lagrangian, paper section
 * **Step cut-back**: a Newton failure (no convergence, a non-finite value or a
   singular tangent) restores the step's start and halves the step, up to
   ``max_cutbacks`` times, then raises :class:`NewtonDivergedError`.
+* **Exact constraints** (``exact_straight_constraints``, default on): FE nodes
+  on flat (axis-aligned) dies and symmetry planes have their normal condition
+  eliminated from the Newton system (``MatZeroRowsColumns``; a remaining gap,
+  at a new contact or the run's start, is lifted into the step, which is then
+  taken in full); reactions are the residual at those dofs. Same loads as the
+  augmented Lagrangian (< 1e-6, tests), no penalty rows, no multiplier lag.
 * **Capture step control** (``capture_step_control``, default on): a free
   boundary node whose motion over a step would end inside a die (a side
   folding onto a die with friction, a die arriving) closes its gap in that
@@ -250,6 +256,7 @@ class RigidPlasticSolver:
         self._exact_reactions = None
         self._lift = self._lift_of = None     # lifting vector of the elimination (per PETSc system)
         self._exact_gap = None
+        self._n_exact_global = 0
         #: beta (MPa s) of the kernels' strain-rate-gradient stabilisation of meshless cells.
         self.efg_stabilization = self.settings.efg_stabilization * self.reference_stress / self.reference_rate
         edges = discretization.boundary_edges[discretization.boundary_edge_owned]
@@ -756,8 +763,12 @@ class RigidPlasticSolver:
         self._exact_values = np.zeros(0)
         self._exact_reactions = None
         self._exact_gap = None             # unknown until the next elimination
+        self._n_exact_global = 0
         if self.contact.exact_nodes:
             self._exact_dofs, self._exact_values, _ = self.contact.exact_constraints()
+            # Collective: without exact dofs anywhere (full EFG, curved dies only) the
+            # elimination and its reductions are skipped on every rank.
+            self._n_exact_global = self.comm.allreduce(len(self._exact_dofs), op=MPI.SUM)
 
     def _exact_violation(self):
         """max |prescribed - current| over the exact constraints' dofs, all ranks (mm/s).
@@ -765,7 +776,7 @@ class RigidPlasticSolver:
         Known without a reduction after an elimination: a lifted step is taken in
         full and meets the values (0), otherwise the dofs did not move.
         """
-        if not self.contact.exact_nodes:
+        if not self._n_exact_global:
             return 0.0
         if self._exact_gap is not None:
             return self._exact_gap
@@ -785,18 +796,20 @@ class RigidPlasticSolver:
         Returns:
             True if some constrained dof still had a gap (the step must be taken in full).
         """
-        if not self.contact.exact_nodes:
+        if not self._n_exact_global:
             return False
         if self._lift is None or self._lift_of is not self.du:      # one per PETSc system
             self._lift, self._lift_of = self.du.duplicate(), self.du
         lift = self._lift
         lift.zeroEntries()
         gap = self._exact_values - self.u.x.array[self._exact_dofs] if len(self._exact_dofs) else np.zeros(0)
-        if len(self._exact_dofs):
-            lift.getArray()[self._exact_dofs] = gap
-        self.A.zeroRowsColumnsLocal(self._exact_dofs, 1.0, lift, self.b)
         worst = self.comm.allreduce(float(np.max(np.abs(gap), initial=0.0)), op=MPI.MAX)
         lifted = worst > self.settings.constraint_tolerance * np.linalg.norm(self.reference_die.velocity)
+        if lifted and len(self._exact_dofs):
+            lift.getArray()[self._exact_dofs] = gap
+        # (Within the tolerance the dofs count as met: no lift, they do not move, and
+        # the line search's slope has no constraint term to miss.)
+        self.A.zeroRowsColumnsLocal(self._exact_dofs, 1.0, lift, self.b)
         self._exact_gap = 0.0 if lifted else worst
         return lifted
 
@@ -808,8 +821,9 @@ class RigidPlasticSolver:
         """
         self.contact.prepare(self.disc.coordinates())
         self._set_rank_one_weight(1.0)
-        # Without elimination: the exact constraints' dofs keep their rows (the
-        # functional restricted to nothing), so that finite differences match.
+        # Without elimination: the exact nodes are out of the augmented Lagrangian
+        # and their rows are kept, so the residual and matrix are the derivatives of
+        # one functional (finite differences match).
         self._eliminate = False
         try:
             tangents = self._assemble_residual()
@@ -907,6 +921,8 @@ class RigidPlasticSolver:
             violation = max(self.contact.constraint_violation(u_nodes), self._exact_violation())
             converged = (correction <= s.velocity_tolerance * speed
                          and violation <= s.constraint_tolerance * speed
+                         # (the floor is collective: every operand before it is a global value,
+                         # so all ranks evaluate it or none)
                          and (residual_norm <= s.residual_tolerance * max(self.internal_norm, 1e-300)
                               or (have_matrix and residual_norm <= self._residual_round_off())))
             if converged:
@@ -1063,6 +1079,15 @@ class RigidPlasticSolver:
             v = (1.0 + w) * v0 - w * v_prev
             rate_fe = (1.0 + w) * rate_fe0 - w * rate_fe_prev
             rate_custom = [(1.0 + w) * a - w * b for a, b in zip(rate_custom0, rate_custom_prev)]
+            # Die contact nodes keep the solved normal velocity (the die's, or the gap
+            # closing's target): extrapolating it would lift a node that just reached
+            # the die off again, or land a closing one off the die.
+            contact = self.contact
+            for active, normal in zip(contact.die_active, contact.die_normal):
+                idx = np.flatnonzero(active)
+                if idx.size:
+                    n = normal[idx]
+                    v[idx] += np.einsum("ij,ij->i", v0[idx] - v[idx], n)[:, None] * n
         return (v0, rate_fe0, rate_custom0), (v, rate_fe, rate_custom)
 
     def _advance_once(self, dt, x0, d0, strain0):
@@ -1079,18 +1104,21 @@ class RigidPlasticSolver:
             # instead (ContactManager.close_gaps); a few rounds, as closing one node can
             # push its neighbour in. The step's die force is the average over the step:
             # the free solve's until the touch, the closing solve's after it.
-            free_forces, in_contact = forces, None
+            # Per die: the touch fraction of the round that first added nodes to it.
+            free_forces, touch_fraction = forces, np.full(len(dies), np.nan)
             for _ in range(_CLOSING_ROUNDS):
-                added, activity = self.contact.close_gaps(x0, x0 + dt * v, d0, d1, dt)
-                if not added:
+                added, fraction = self.contact.close_gaps(x0, x0 + dt * v, d0, d1, dt)
+                if not added.sum():
                     break
-                in_contact = activity if in_contact is None else in_contact
+                first = (added > 0) & np.isnan(touch_fraction)
+                touch_fraction[first] = fraction[first]
                 more, reactions = self._solve_at(x0, d0)
                 iterations += more
                 solved, (v, rate_fe, rate_custom) = self._step_motion(dt)
-            if in_contact is not None:
-                forces = [(1.0 - in_contact) * f0 + in_contact * f1
-                          for f0, f1 in zip(free_forces, self.contact.die_forces(reactions))]
+            if np.any(np.isfinite(touch_fraction)):
+                closed_forces = self.contact.die_forces(reactions)
+                forces = [f1 if np.isnan(t) else (1.0 - t) * f0 + t * f1
+                          for t, f0, f1 in zip(touch_fraction, free_forces, closed_forces)]
         self._previous = (solved[0].copy(), solved[1].copy(), [r.copy() for r in solved[2]], dt)
         load_stroke = self._stroke_of(d0)
         x1 = x0 + dt * v

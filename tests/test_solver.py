@@ -134,16 +134,18 @@ def test_fold_over_nodes_become_contact_nodes(friction_runs):
     assert summary["contact_nodes"]["top"] > 21 and summary["contact_nodes"]["bottom"] > 21
 
 
-def test_fold_over_nodes_close_their_gap_instead_of_being_projected():
+@pytest.mark.parametrize("time_integration", ["euler", "ab2"])
+def test_fold_over_nodes_close_their_gap_instead_of_being_projected(time_integration):
     """Capture step control: a side node folding onto a die lands on it in the step it
-    reaches it (Euler update: exactly), instead of passing into it and being put back."""
+    reaches it, instead of passing into it and being put back (contact nodes move with
+    their solved normal velocity, also under AB2)."""
     worst, closed = {}, {}
     for control in (False, True):
         billet = de.rectangular_billet(40.0, 40.0, 10, 10)
         dies = [de.flat_die("top", 40.0, "down", (0.0, -1.0), 1.0), de.flat_die("bottom", 0.0, "up", friction=1.0)]
         solver = de.RigidPlasticSolver(
             de.FEMesh(billet.mesh), de.PowerLaw(68.9, 0.1), dies, [de.SymmetryPlane("centre", (20.0, 0.0), (1.0, 0.0))],
-            settings=de.SolverSettings(time_integration="euler", capture_step_control=control))
+            settings=de.SolverSettings(time_integration=time_integration, capture_step_control=control))
         contact = solver.contact
         capture, close_gaps = contact.capture, contact.close_gaps
         worst[control], closed[control] = 0.0, 0
@@ -155,8 +157,8 @@ def test_fold_over_nodes_close_their_gap_instead_of_being_projected():
 
         def counted_close_gaps(*args):
             added, fraction = close_gaps(*args)
-            assert added == 0 or 0.0 < fraction <= 1.0
-            closed[control] += added
+            assert np.all((added == 0) | ((0.0 < fraction) & (fraction <= 1.0)))
+            closed[control] += int(added.sum())
             return added, fraction
 
         contact.capture, contact.close_gaps = measured_capture, counted_close_gaps
@@ -311,3 +313,22 @@ def test_exact_straight_constraints_match_the_augmented_lagrangian(friction):
     dofs, values, _ = solver.contact.exact_constraints()
     assert solver.comm.allreduce(len(dofs), op=MPI.SUM) > 0
     assert runs[True].total_iterations <= runs[False].total_iterations
+
+
+def test_node_on_two_collinear_dies_gives_its_reaction_once():
+    """Two collinear flat dies under the billet (a straight die claims the nodes near its
+    line): each bottom node's dof is fixed by one die only, the forces balance."""
+    totals = {}
+    for exact in (False, True):
+        billet = de.rectangular_billet(40.0, 40.0, 10, 10)
+        dies = [de.flat_die("top", 40.0, "down", (0.0, -1.0)),
+                de.RigidDie("left", [de.Segment((-100.0, 0.0), (10.0, 0.0))]),
+                de.RigidDie("right", [de.Segment((10.0, 0.0), (100.0, 0.0))])]
+        solver = de.RigidPlasticSolver(de.FEMesh(billet.mesh), de.PowerLaw(68.9, 0.1), dies,
+                                       [de.SymmetryPlane("centre", (20.0, 0.0), (1.0, 0.0))],
+                                       settings=de.SolverSettings(exact_straight_constraints=exact))
+        record = solver.run(1.2, 0.4)[-1]
+        top, left, right = (f[1] for f in record.forces)
+        assert abs(top + left + right) <= 1e-6 * abs(top)
+        totals[exact] = (top, left + right)
+    assert totals[True] == pytest.approx(totals[False], rel=1e-6)
