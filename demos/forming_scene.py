@@ -54,7 +54,7 @@ def add_common_arguments(parser, stroke, step, friction=0.3):
     parser.add_argument("--box-margin", type=float, default=0.0,
                         help="widen each conversion box by this many cell sizes (0: the paper's boxes)")
     parser.add_argument("--refine", action="store_true",
-                        help="switch boundary node refinement on (off by default: forging takes 1.8x "
+                        help="switch boundary node refinement on (off by default: forging takes about 2x "
                              "the wall time with it)")
     parser.add_argument("--no-refine", action="store_true", help="boundary node refinement off (the default)")
     parser.add_argument("--no-output-files", action="store_true", help="skip PNGs and the time series")

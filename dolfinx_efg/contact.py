@@ -202,7 +202,7 @@ class ContactManager:
             x[on] -= offset[:, None] * plane.normal
         return x
 
-    def close_gaps(self, x0, x1, displacements0, displacements1, dt):
+    def close_gaps(self, x0, x1, displacements0, displacements1, dt, extrapolation=None):
         """Gap closing: free nodes passing into a die in a step close their gap in it (collective).
 
         A free boundary node whose motion over the step ends inside a die
@@ -222,6 +222,11 @@ class ContactManager:
                 of the last solve.
             displacements0, displacements1: each die's displacement there (mm).
             dt: step (s).
+            extrapolation: ``(w, v_prev)`` when the nodes move with the AB2 velocity
+                ``(1 + w) v - w v_prev`` (``v_prev`` (n_local, 2) the last step's
+                solved nodal velocities): the target on the solved ``v`` is then
+                ``(v - V) . n = -(g0/dt - w (v_prev - V) . n) / (1 + w)``, which
+                lands the moved node on the die.
         Returns:
             (nodes added per die, their mean contact fraction per die (0 where
             none was added)), (n_dies,) arrays, all ranks.
@@ -248,7 +253,11 @@ class ContactManager:
             self.die_active[k][idx] = True
             self.die_multiplier[k][idx] = 0.0
             self.die_normal[k][idx] = normal
-            self.die_closing[k][idx] = gap0 / dt
+            closing = gap0 / dt
+            if extrapolation is not None:
+                w, v_prev = extrapolation
+                closing = (closing - w * np.einsum("ij,ij->i", v_prev[idx] - die.velocity, normal)) / (1.0 + w)
+            self.die_closing[k][idx] = closing
             self.die_activity[k][idx] = -gap1 / (gap0 - gap1)
             counts[:, k] = idx.size, self.die_activity[k][idx].sum()
         self.fe_mesh.comm.Allreduce(MPI.IN_PLACE, counts, op=MPI.SUM)

@@ -1079,15 +1079,6 @@ class RigidPlasticSolver:
             v = (1.0 + w) * v0 - w * v_prev
             rate_fe = (1.0 + w) * rate_fe0 - w * rate_fe_prev
             rate_custom = [(1.0 + w) * a - w * b for a, b in zip(rate_custom0, rate_custom_prev)]
-            # Die contact nodes keep the solved normal velocity (the die's, or the gap
-            # closing's target): extrapolating it would lift a node that just reached
-            # the die off again, or land a closing one off the die.
-            contact = self.contact
-            for active, normal in zip(contact.die_active, contact.die_normal):
-                idx = np.flatnonzero(active)
-                if idx.size:
-                    n = normal[idx]
-                    v[idx] += np.einsum("ij,ij->i", v0[idx] - v[idx], n)[:, None] * n
         return (v0, rate_fe0, rate_custom0), (v, rate_fe, rate_custom)
 
     def _advance_once(self, dt, x0, d0, strain0):
@@ -1106,8 +1097,13 @@ class RigidPlasticSolver:
             # the free solve's until the touch, the closing solve's after it.
             # Per die: the touch fraction of the round that first added nodes to it.
             free_forces, touch_fraction = forces, np.full(len(dies), np.nan)
+            # The nodes move with the AB2 velocity (1 + w) v0 - w v_prev: the closing
+            # target on the solved v0 is set so that this lands them on the die.
+            extrapolation = None
+            if self.settings.time_integration == "ab2" and self._previous is not None:
+                extrapolation = (0.5 * dt / self._previous[3], self._previous[0])
             for _ in range(_CLOSING_ROUNDS):
-                added, fraction = self.contact.close_gaps(x0, x0 + dt * v, d0, d1, dt)
+                added, fraction = self.contact.close_gaps(x0, x0 + dt * v, d0, d1, dt, extrapolation)
                 if not added.sum():
                     break
                 first = (added > 0) & np.isnan(touch_fraction)

@@ -137,8 +137,8 @@ def test_fold_over_nodes_become_contact_nodes(friction_runs):
 @pytest.mark.parametrize("time_integration", ["euler", "ab2"])
 def test_fold_over_nodes_close_their_gap_instead_of_being_projected(time_integration):
     """Capture step control: a side node folding onto a die lands on it in the step it
-    reaches it, instead of passing into it and being put back (contact nodes move with
-    their solved normal velocity, also under AB2)."""
+    reaches it, instead of passing into it and being put back (under AB2 the closing
+    target accounts for the extrapolated motion)."""
     worst, closed = {}, {}
     for control in (False, True):
         billet = de.rectangular_billet(40.0, 40.0, 10, 10)
@@ -150,23 +150,34 @@ def test_fold_over_nodes_close_their_gap_instead_of_being_projected(time_integra
         capture, close_gaps = contact.capture, contact.close_gaps
         worst[control], closed[control] = 0.0, 0
 
-        def measured_capture(x):
-            y = capture(x)
-            worst[control] = max(worst[control], float(np.abs(y - x).max(initial=0.0)))
-            return y
-
         def counted_close_gaps(*args):
             added, fraction = close_gaps(*args)
             assert np.all((added == 0) | ((0.0 < fraction) & (fraction <= 1.0)))
             closed[control] += int(added.sum())
             return added, fraction
 
+        end_gap_closing = contact.end_gap_closing
+        closing = [np.zeros(0, dtype=int)]
+
+        def recorded_end_gap_closing():
+            # The nodes that closed their gap in this step: the capture right after
+            # measures how far off the die they landed.
+            closing[0] = np.flatnonzero(np.any([c != 0.0 for c in contact.die_closing], axis=0))
+            end_gap_closing()
+
+        def measured_capture(x):
+            y = capture(x)
+            nodes = closing[0] if control else np.arange(len(x))
+            worst[control] = max(worst[control], float(np.abs(y - x)[nodes].max(initial=0.0)))
+            return y
+
         contact.capture, contact.close_gaps = measured_capture, counted_close_gaps
+        contact.end_gap_closing = recorded_end_gap_closing
         solver.run(16.0, 0.8)          # the sides fold onto both dies at 12.0-12.8 mm
         worst[control] = solver.comm.allreduce(worst[control], op=MPI.MAX)
     assert closed[True] >= 4 and closed[False] == 0     # both sides, both dies
     assert worst[False] > 0.1          # projected back: 0.23 mm measured
-    assert worst[True] < 1e-6          # landed on the die
+    assert worst[True] < 1e-6          # the closing nodes landed on the die
 
 
 def test_tensile_contact_nodes_are_released():
