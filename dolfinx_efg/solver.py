@@ -58,7 +58,7 @@ fixed configuration, then moves the nodes (updated Lagrangian, paper section
   the load rises within the step where the touch falls instead of jumping at
   the next step. Measured, plane-strain upsetting m = 0.3, ``coupled``
   (central box) against ``fe``: 1.45 % max difference without it (two fold-over
-  captures one step apart), 0.80 % with it.
+  captures one step apart), 0.62 % with it.
 * **Time integration**: the explicit update ``x += v dt`` loses volume at
   first order in the step (homogeneous compression: 1 % volume at 50 %
   reduction with 1 % steps). The default ``"ab2"`` moves nodes and accumulates

@@ -304,7 +304,7 @@ def test_adaptive_monitor_converts_barrelled_sides():
 
 def test_coupled_with_friction_follows_fe():
     """m = 0.3, plane strain, central EFG box: the coupled load follows fe within 1 %
-    (the paper billets' 50 % runs: README, 0.80 % central and 0.99 % corner box)."""
+    (the paper billets' 50 % runs: README, 0.62 % central and 0.74 % corner box)."""
     coupled = coupled_solver(friction=0.3)
     coupled.run(12.0, 0.4)
     fe = de.FEMesh(de.rectangular_billet(40.0, 40.0, 10, 10).mesh)
