@@ -246,16 +246,13 @@ class PlainUpsetting:
         raise RuntimeError("plain solver: line search found no decrease")
 
     def _hardening_coefficients(self, dt):
-        """(a, b) of the flow stress ``(a + b rate) rate^m``: the rule of the plugin's
-        ``RigidPlasticSolver._hardening_coefficients`` (secant slope over the step's
-        increment at the last rate, capped; explicit at the first step or when off)."""
-        h = MATERIAL.hardening(self.strain)
+        """(a, b) of the flow stress ``(a + b rate) rate^m``: the plugin's rule
+        (:meth:`dolfinx_efg.Material.implicit_hardening`; explicit at the first step or
+        when off, as ``RigidPlasticSolver._hardening_coefficients``)."""
         if not self.settings.implicit_hardening or not self.loads:
+            h = MATERIAL.hardening(self.strain)
             return h, np.zeros_like(h)
-        span = np.maximum(self.rate, self.rate_ref)
-        b = (MATERIAL.hardening(self.strain + dt * span) - h) / span
-        b = np.clip(b, 0.0, 0.5 * h / np.maximum(self.rate, self.limiting_rate))
-        return h - b * np.maximum(self.rate, self.limiting_rate), b
+        return MATERIAL.implicit_hardening(self.strain, self.rate, dt, self.rate_ref, self.limiting_rate)
 
     def advance(self, dt: float):
         """One step of ``dt`` seconds: solve, then move nodes and strains (AB2, Euler first)."""

@@ -137,14 +137,14 @@ class ContactManager:
         # Exact (eliminated) normal constraints of FE nodes on axis-aligned straight
         # dies and planes (exact_constraints); the solver switches them on.
         self.exact_nodes = False
-        self._straight_normal = [die.profile[0].closest(np.zeros((1, 2)))[1][0].copy() if die.straight else None
-                                 for die in self.dies]
-        self._die_axis = [None if n is None else _axis_of(n) for n in self._straight_normal]
+        self._die_axis = [None if die.straight_normal is None else _axis_of(die.straight_normal)
+                          for die in self.dies]
         self._plane_axis = [_axis_of(plane.normal) for plane in self.planes]
         self.kappa = np.zeros(n)
         self.shear_yield = np.zeros(n)
         self.friction_velocity = 1.0
         self._sets = None
+        self._n_al_global = None      # set by prepare(); None: unknown, reduce
 
     # -- state -----------------------------------------------------------------
     def state(self):
@@ -283,8 +283,8 @@ class ContactManager:
             idx = np.flatnonzero(self.die_active[k])
             if idx.size == 0:
                 continue
-            if self._straight_normal[k] is not None:
-                self.die_normal[k][idx] = self._straight_normal[k]
+            if die.straight_normal is not None:
+                self.die_normal[k][idx] = die.straight_normal
             else:
                 self.die_normal[k][idx] = die.closest(x[idx])[2]
 
@@ -334,6 +334,11 @@ class ContactManager:
                 self._friction.append(die.friction * self.shear_yield * weights * 2.0 / np.pi)
             else:
                 self._friction.append(None)
+        # Global count of augmented-Lagrangian nodes (here, where the call is collective,
+        # not in the lazily rebuilt _terms): without any, the violation and multiplier
+        # updates of the Newton iterations that follow need no reduction.
+        n_al = sum(term[0].size for term, k in zip(self._terms(), self._term_set) if k >= 0)
+        self._n_al_global = self.fe_mesh.comm.allreduce(n_al, op=MPI.SUM)
 
     def _terms(self):
         """Kernel terms ``(nodes, normals, die velocity, multipliers or None, friction or None, closing or None)``.
@@ -378,15 +383,10 @@ class ContactManager:
                     sets.append((idx[is_exact], normal[is_exact], velocity, friction[idx[is_exact]], None))
                     term_set.append(-1 - k)     # friction-only term of set k
                 exact.append(None if not np.any(is_exact) else
-                             (idx[is_exact], axis, normal[is_exact, axis],
+                             (idx[is_exact], axis,
                               velocity[axis] - normal[is_exact, axis] * (0.0 if closing_idx is None
                                                                           else closing_idx[is_exact])))
             self._sets, self._term_set, self._exact = sets, term_set, exact
-            # Global count of augmented-Lagrangian nodes: without any, the violation and
-            # multiplier updates need no reduction. (Every rank rebuilds the sets at the
-            # same call: the state changes that drop them are collective.)
-            n_al = sum(t[0].size for t, k in zip(sets, term_set) if k >= 0)
-            self._n_al_global = self.fe_mesh.comm.allreduce(n_al, op=MPI.SUM)
         multipliers = self.die_multiplier + self.plane_multiplier
         return [(idx, normal, velocity, multipliers[k] if k >= 0 else None, friction, closing)
                 for (idx, normal, velocity, friction, closing), k in zip(self._sets, self._term_set)]
@@ -403,19 +403,14 @@ class ContactManager:
 
         Returns:
             (local dof indices (2 node + axis) of owned FE nodes, prescribed values
-            (mm/s), per constraint set: None or (nodes, axis, normal component
-            along the axis (+-1), prescribed values)). A dof appears once.
+            (mm/s)). A dof appears once.
         """
         self._terms()
-        dofs, values = [], []
-        for entry in self._exact:
-            if entry is not None:
-                idx, axis, _, target = entry
-                dofs.append(2 * idx + axis)
-                values.append(target)
-        if not dofs:
-            return np.zeros(0, dtype=np.int32), np.zeros(0), self._exact
-        return np.concatenate(dofs).astype(np.int32), np.concatenate(values), self._exact
+        entries = [entry for entry in self._exact if entry is not None]
+        if not entries:
+            return np.zeros(0, dtype=np.int32), np.zeros(0)
+        return (np.concatenate([2 * idx + axis for idx, axis, _ in entries]).astype(np.int32),
+                np.concatenate([target for _, _, target in entries]))
 
     @staticmethod
     def _gap_rate(rel, normal, closing):
@@ -504,7 +499,7 @@ class ContactManager:
             # the constrained dof (the normal axis; friction is tangential).
             for k, entry in enumerate(self._exact[: len(self.dies)]):
                 if entry is not None:
-                    idx, axis, _, _ = entry
+                    idx, axis, _ = entry
                     forces[k][idx, axis] += exact_reactions[2 * idx + axis]
         return forces
 
@@ -518,12 +513,11 @@ class ContactManager:
                 update would only shift the contact force by kappa g and
                 unbalance a converged residual (collective decision).
         """
-        worst = 0.0
-        gaps = []
-        terms = self._terms()
         if self._n_al_global == 0:
             return 0.0
-        for idx, normal, velocity, multiplier, _, closing in terms:
+        worst = 0.0
+        gaps = []
+        for idx, normal, velocity, multiplier, _, closing in self._terms():
             if multiplier is None:
                 continue
             gap_rate = self._gap_rate(u_nodes[idx] - velocity, normal, closing)
@@ -538,11 +532,10 @@ class ContactManager:
 
     def constraint_violation(self, u_nodes: np.ndarray) -> float:
         """max |g| (mm/s) over all constrained nodes, all ranks."""
-        worst = 0.0
-        terms = self._terms()
         if self._n_al_global == 0:
             return 0.0
-        for idx, normal, velocity, multiplier, _, closing in terms:
+        worst = 0.0
+        for idx, normal, velocity, multiplier, _, closing in self._terms():
             if idx.size and multiplier is not None:
                 g = self._gap_rate(u_nodes[idx] - velocity, normal, closing)
                 worst = max(worst, float(np.max(np.abs(g))))

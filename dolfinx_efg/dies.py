@@ -147,6 +147,11 @@ class RigidDie:
         return len(self.profile) == 1 and isinstance(self.profile[0], Segment)
 
     @property
+    def straight_normal(self):
+        """The normal (2,) of a straight die, None for a profile of several parts."""
+        return None if self._line is None else self._line[3]
+
+    @property
     def moving(self) -> bool:
         return bool(np.any(self.velocity != 0.0))
 

@@ -41,6 +41,30 @@ class Material:
         """Strain-dependent factor h(eps_bar) of the flow stress (MPa s^m)."""
         raise NotImplementedError
 
+    def implicit_hardening(self, strain, previous_rate, dt, reference_rate, limiting_rate):
+        """(a, b) of the step's flow stress ``(a + b rate) rate^m`` (implicit hardening).
+
+        ``a + b rate = h(eps_n) + b (rate - rate_prev)`` with ``b`` the secant
+        slope of ``h`` over the step's increment at the last rate, ``dt *
+        max(rate_prev, reference_rate)`` (at a point that was rigid the tangent
+        slope at a small strain would overstate the hardening of a step that
+        sets it flowing), capped so that ``a >= h / 2``, 0 for softening. See
+        :meth:`dolfinx_efg.solver.RigidPlasticSolver._hardening_coefficients`.
+
+        Args:
+            strain: effective strain at the step's start.
+            previous_rate: the last step's effective strain rate (1/s).
+            dt: step (s); reference_rate, limiting_rate: 1/s.
+        Returns:
+            (a (MPa s^m), b (MPa s^(m+1))), shaped like ``strain``.
+        """
+        h = self.hardening(strain)
+        span = np.maximum(previous_rate, reference_rate)
+        b = (self.hardening(strain + dt * span) - h) / span
+        rate = np.maximum(previous_rate, limiting_rate)
+        b = np.clip(b, 0.0, 0.5 * h / rate)
+        return h - b * rate, b
+
     def flow_stress(self, effective_strain, effective_strain_rate=1.0) -> np.ndarray:
         """Flow stress sigma_bar (MPa) at a strain and strain rate (1/s)."""
         h = self.hardening(np.asarray(effective_strain, dtype=np.float64))

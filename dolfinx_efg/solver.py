@@ -652,24 +652,17 @@ class RigidPlasticSolver:
         Returns:
             (a (MPa s^m), b (MPa s^(m+1)) or None when explicit).
         """
-        h = self.material.hardening(strain)
         dt = self._step_dt
         # The first step has no previous rate to refer to: explicit there. So is the
         # first step after a conversion: the previous rates are the FE field's, and
         # where the new EFG field is sharper (a punch corner) b (rate - rate_prev)
-        # stiffens it for that step (measured, extrusion scene, first event: +7.2 %
-        # load against fe in that step, +3.0 % explicit, then +2.8 % either way).
+        # stiffens it for that step (measured, extrusion scene, first event, against
+        # fe with the same rule: +7.1 % implicit, +3.0 % explicit in that step).
         if (dt is None or not self.settings.implicit_hardening or not self.history
                 or self._explicit_hardening_steps > 0):
-            return h, None
-        # Secant over at least the mean rate's increment: at a point that was rigid
-        # (rate_prev ~ rate_0) the tangent slope at a small strain (n h / eps) would
-        # overstate the hardening of a step that sets it flowing many times over.
-        span = np.maximum(previous_rate, self.reference_rate)
-        b = (self.material.hardening(strain + dt * span) - h) / span
-        rate = np.maximum(previous_rate, self.limiting_rate)
-        b = np.clip(b, 0.0, 0.5 * h / rate)
-        return h - b * rate, b
+            return self.material.hardening(strain), None
+        return self.material.implicit_hardening(strain, previous_rate, dt, self.reference_rate,
+                                                self.limiting_rate)
 
     def _nodal_flow_stress(self, strain_fe, rate_fe, strain_custom, rate_custom):
         """Cell-averaged flow stress lumped to nodes (MPa), consistent in parallel."""
@@ -765,10 +758,15 @@ class RigidPlasticSolver:
         self._exact_gap = None             # unknown until the next elimination
         self._n_exact_global = 0
         if self.contact.exact_nodes:
-            self._exact_dofs, self._exact_values, _ = self.contact.exact_constraints()
+            self._exact_dofs, self._exact_values = self.contact.exact_constraints()
             # Collective: without exact dofs anywhere (full EFG, curved dies only) the
             # elimination and its reductions are skipped on every rank.
             self._n_exact_global = self.comm.allreduce(len(self._exact_dofs), op=MPI.SUM)
+
+    def _exact_gaps(self):
+        """(prescribed - current at the local exact dofs, its max |.| over all ranks) (mm/s; collective)."""
+        gap = self._exact_values - self.u.x.array[self._exact_dofs]
+        return gap, self.comm.allreduce(float(np.max(np.abs(gap), initial=0.0)), op=MPI.MAX)
 
     def _exact_violation(self):
         """max |prescribed - current| over the exact constraints' dofs, all ranks (mm/s).
@@ -778,10 +776,7 @@ class RigidPlasticSolver:
         """
         if not self._n_exact_global:
             return 0.0
-        if self._exact_gap is not None:
-            return self._exact_gap
-        gap = self._exact_values - self.u.x.array[self._exact_dofs] if len(self._exact_dofs) else np.zeros(0)
-        return self.comm.allreduce(float(np.max(np.abs(gap), initial=0.0)), op=MPI.MAX)
+        return self._exact_gap if self._exact_gap is not None else self._exact_gaps()[1]
 
     def _eliminate_exact_constraints(self):
         """Row and column elimination of the exact constraints in ``A du = b`` (collective).
@@ -802,8 +797,7 @@ class RigidPlasticSolver:
             self._lift, self._lift_of = self.du.duplicate(), self.du
         lift = self._lift
         lift.zeroEntries()
-        gap = self._exact_values - self.u.x.array[self._exact_dofs] if len(self._exact_dofs) else np.zeros(0)
-        worst = self.comm.allreduce(float(np.max(np.abs(gap), initial=0.0)), op=MPI.MAX)
+        gap, worst = self._exact_gaps()
         lifted = worst > self.settings.constraint_tolerance * np.linalg.norm(self.reference_die.velocity)
         if lifted and len(self._exact_dofs):
             lift.getArray()[self._exact_dofs] = gap
@@ -1065,17 +1059,22 @@ class RigidPlasticSolver:
         self._explicit_hardening_steps = max(self._explicit_hardening_steps - 1, 0)
         return record
 
+    def _ab2_weight(self, dt):
+        """``w = dt / (2 dt_prev)`` of the AB2 update ``(1 + w) y_n - w y_{n-1}``, or None (Euler)."""
+        if self.settings.time_integration == "ab2" and self._previous is not None:
+            return 0.5 * dt / self._previous[3]
+        return None
+
     def _step_motion(self, dt):
         """Solved rates and the AB2 (or Euler) nodal velocity and rates of a step of ``dt``."""
         rate_fe0, rate_custom0 = self._rates()
         rate_fe, rate_custom = rate_fe0, rate_custom0
         v0 = self._u_nodes().copy()
         v = v0
-        previous = self._previous
-        if self.settings.time_integration == "ab2" and previous is not None:
+        w = self._ab2_weight(dt)
+        if w is not None:
             # Adams-Bashforth 2 on the nodal trajectories and the strain, variable step.
-            v_prev, rate_fe_prev, rate_custom_prev, dt_prev = previous
-            w = 0.5 * dt / dt_prev
+            v_prev, rate_fe_prev, rate_custom_prev, _ = self._previous
             v = (1.0 + w) * v0 - w * v_prev
             rate_fe = (1.0 + w) * rate_fe0 - w * rate_fe_prev
             rate_custom = [(1.0 + w) * a - w * b for a, b in zip(rate_custom0, rate_custom_prev)]
@@ -1093,15 +1092,13 @@ class RigidPlasticSolver:
         if self.settings.capture_step_control:
             # Free nodes that would end the step inside a die close their gap in it
             # instead (ContactManager.close_gaps); a few rounds, as closing one node can
-            # push its neighbour in. The step's die force is the average over the step:
-            # the free solve's until the touch, the closing solve's after it.
-            # Per die: the touch fraction of the round that first added nodes to it.
+            # push its neighbour in. Under AB2 the closing target accounts for the
+            # extrapolated motion. The step's die force is the average over the step:
+            # the free solve's until the touch, the closing solve's after it, with the
+            # touch fraction of the round that first added nodes to that die.
             free_forces, touch_fraction = forces, np.full(len(dies), np.nan)
-            # The nodes move with the AB2 velocity (1 + w) v0 - w v_prev: the closing
-            # target on the solved v0 is set so that this lands them on the die.
-            extrapolation = None
-            if self.settings.time_integration == "ab2" and self._previous is not None:
-                extrapolation = (0.5 * dt / self._previous[3], self._previous[0])
+            w = self._ab2_weight(dt)
+            extrapolation = None if w is None else (w, self._previous[0])
             for _ in range(_CLOSING_ROUNDS):
                 added, fraction = self.contact.close_gaps(x0, x0 + dt * v, d0, d1, dt, extrapolation)
                 if not added.sum():

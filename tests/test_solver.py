@@ -321,7 +321,7 @@ def test_exact_straight_constraints_match_the_augmented_lagrangian(friction):
     assert solver.comm.allreduce(int(top.sum()), op=MPI.SUM) >= 11
     v = solver._u_nodes()
     assert np.all(v[top, 1] == -1.0)                  # prescribed, not approached
-    dofs, values, _ = solver.contact.exact_constraints()
+    dofs, values = solver.contact.exact_constraints()
     assert solver.comm.allreduce(len(dofs), op=MPI.SUM) > 0
     assert runs[True].total_iterations <= runs[False].total_iterations
 
