@@ -66,7 +66,7 @@ PAPER_HARDENING = {"upsetting-ps": (68.9, 0.1), "upsetting-axi": (209.0, 0.122),
 DEFAULTS = {"penalty": de.SolverSettings.penalty, "n": None, "friction": 0.3, "reduction": 0.5,
             "step": 0.01, "limiting_rate_ratio": de.SolverSettings.limiting_rate_ratio,
             "friction_velocity_ratio": de.SolverSettings.friction_velocity_ratio,
-            "alpha_scale": de.DEFAULT_ALPHA_SCALE, "max_steps": None,
+            "alpha_scale": de.DEFAULT_ALPHA_SCALE, "max_steps": None, "billet_cells": None,
             "max_iterations": de.SolverSettings.max_iterations}
 
 
@@ -203,7 +203,10 @@ def quick_cases():
             Case("upsetting-ps", "combined", "n=0.5, rate 1e-5", {"n": 0.5, "limiting_rate_ratio": 1e-5, **short}),
             Case("upsetting-ps", "n", "0.5", {"n": 0.5, **short}),
             Case("upsetting-axi", "combined", "m=1, 5 % steps", {"friction": 1.0, "reduction": 0.1, "step": 0.05}),
-            Case("upsetting-coupled", "alpha_scale", "1", {"alpha_scale": 1.0, "reduction": 0.04, "step": 0.02}),
+            # On the paper billet: in the coarse quick billet every EFG node is next to the
+            # interface layer, whose cover rule (mls.covering_radii) rescues alpha_scale 1.
+            Case("upsetting-coupled", "alpha_scale", "1", {"alpha_scale": 1.0, "reduction": 0.04, "step": 0.02,
+                                                           "billet_cells": 20}),
             # The forging scene keeps its 441-node billet: one 0.4 mm step.
             Case("forging-adaptive", "penalty", "100", {"penalty": 1e2, "reduction": 0.01})]
 
@@ -242,7 +245,7 @@ def build(case, quick, comm):
         billet = de.rectangular_billet(20.0, 18.0, 5, 5, comm=comm) if quick else de.axisymmetric_billet(1, comm=comm)
         planes = [de.SymmetryPlane("axis", (0.0, 0.0), (1.0, 0.0))]
     else:
-        billet = de.plane_strain_billet(8 if quick else 20, comm=comm)
+        billet = de.plane_strain_billet(case.setting("billet_cells") or (8 if quick else 20), comm=comm)
         planes = [de.SymmetryPlane("centre line", (20.0, 0.0), (1.0, 0.0))]
     dies = [de.flat_die("top", billet.y0 + billet.height, "down", velocity=(0.0, -1.0), friction=friction),
             de.flat_die("bottom", billet.y0, "up", friction=friction)]

@@ -57,6 +57,10 @@ def add_common_arguments(parser, stroke, step, friction=0.3):
                         help="switch boundary node refinement on (off by default: forging takes about 2x "
                              "the wall time with it)")
     parser.add_argument("--no-refine", action="store_true", help="boundary node refinement off (the default)")
+    parser.add_argument("--densify", type=int, default=0, metavar="N",
+                        help="an event converting at most N cells also gets EFG nodes at the edge midpoints "
+                             "and centres of its cells (0: vertices only, the paper's rule; 8: adaptive forging "
+                             "within 3 %% of fe at about 4x the wall time)")
     parser.add_argument("--no-output-files", action="store_true", help="skip PNGs and the time series")
     parser.add_argument("--quiet", action="store_true")
 
@@ -76,6 +80,8 @@ def check_common_arguments(parser, args):
         parser.error(f"--box-margin must be >= 0 (cell sizes), got {args.box_margin}")
     if args.max_boxes < 1:
         parser.error(f"--max-boxes must be >= 1, got {args.max_boxes}")
+    if args.densify < 0:
+        parser.error(f"--densify must be >= 0 (cells), got {args.densify}")
     args.refinement = None
     if args.refine and args.no_refine:
         parser.error("--refine and --no-refine contradict each other")
@@ -114,7 +120,8 @@ def run_scene(name, args, solver, snapshots, extra_summary=None, after_step=None
     volume_initial = solver.volume()
     monitor = AdaptiveConversion(solver, args.criteria, args.alpha_scale, args.quadrature_degree,
                                  getattr(args, "refinement", None), max_boxes=getattr(args, "max_boxes", 2),
-                                 box_margin=getattr(args, "box_margin", 0.0)) \
+                                 box_margin=getattr(args, "box_margin", 0.0),
+                                 densify_max_cells=getattr(args, "densify", 0)) \
         if args.method == "adaptive" else None
     series = None
     write_files = args.out is not None and not args.no_output_files

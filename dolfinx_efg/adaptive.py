@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 from mpi4py import MPI
+from scipy.spatial import cKDTree
 
 from .quality import ConversionCriteria, distorted_cells, edge_interference, interference_per_cell
 from .refinement import RefinementCriteria, efg_boundary_segments, select_segments
@@ -51,11 +52,20 @@ class AdaptiveConversion:
             EFG patch lets the meshless field relax away from the die corner:
             measured in the forging scene, adaptive against ``fe`` at 9.6 mm +12 %
             with margin 0, +2.4 % with margin 1 (see the README).
+        densify_max_cells: an event converting at most this many cells also
+            gets EFG nodes at the edge midpoints and centres of its new
+            background cells (:meth:`densify`: half the node spacing in small
+            patches); 0 (the default) converts the vertices only, the paper's
+            rule. Measured, forging scene: adaptive against ``fe`` 4.5 % with 0,
+            3.5 % with 2, 3.0 % with 8, at 2x / 4x the wall time (README).
     """
 
     def __init__(self, solver, criteria=None, alpha_scale=None, quadrature_degree=None,
-                 refinement=None, max_boxes=2, box_margin=0.0):
+                 refinement=None, max_boxes=2, box_margin=0.0, densify_max_cells=0):
         self.solver = solver
+        if int(densify_max_cells) != densify_max_cells or densify_max_cells < 0:
+            raise ValueError(f"densify_max_cells must be an integer >= 0, got {densify_max_cells!r}")
+        self.densify_max_cells = int(densify_max_cells)
         self.refinement = refinement
         if int(max_boxes) != max_boxes or max_boxes < 1:
             raise ValueError(f"max_boxes must be an integer >= 1, got {max_boxes!r}")
@@ -155,13 +165,101 @@ class AdaptiveConversion:
         pad = self.box_margin * solver.cell_size
         boxes = [(x0 - pad, y0 - pad, x1 + pad, y1 + pad) for x0, y0, x1, y1 in boxes]
         converting = cells_in_boxes(x, owned_cells, boxes)
+        event = self.convert(converting)
+        event["distorted_cells"] = count
+        event["boxes"] = [list(map(float, b)) for b in boxes]
+        return event
+
+    def convert(self, converting):
+        """A conversion event of the given cells (collective): convert, follow the node ids, densify.
+
+        :meth:`check` calls it with the cells in the bounding boxes; call it
+        directly to convert chosen cells (bool over the owned DOLFINx cells).
+        Returns the event dict of :meth:`RigidPlasticSolver.convert`, with
+        ``nodes_added`` when the event was densified.
+        """
+        solver = self.solver
         old = solver.disc
         event = solver.convert(converting, self.alpha_scale, self.quadrature_degree)
         self._follow_conversion(old, solver.disc, solver.conversion_maps)
-        event["distorted_cells"] = count
-        event["boxes"] = [list(map(float, b)) for b in boxes]
+        if 0 < event["cells_converted"] <= self.densify_max_cells:
+            event["nodes_added"] = self.densify(solver.conversion_maps["old_background_rows"].size)
+            event["efg_nodes"] = solver.disc.n_efg
         self.events.append(event)
         return event
+
+    def densify(self, n_old_cells):
+        """Denser EFG nodes in the background cells of the last event (collective); returns the count.
+
+        Nodes are added at the edge midpoints and the centres of this rank's
+        background cells from row ``n_old_cells`` on (the new ones; every rank
+        passes its own count), where no node is yet (edges shared with earlier
+        cells, segments split by boundary refinement). Midpoints of billet
+        boundary segments split them (contact node of the die both ends touch);
+        the others are interior nodes. Cells and history are unchanged: the
+        background cells are integration cells only (paper, "Element-free
+        Galerkin method").
+
+        Why: a converted patch with the vertices as nodes carries a smoother
+        field than the bilinear cells it replaces (eq. 16 supports reach two
+        node spacings), so at a die corner, where the FE field has a shear band
+        one cell wide, it raises the load (measured, first step after
+        converting one ram-fillet cell of the extrusion scene at t = 0: +4.2 %
+        against FE with the vertices, -0.3 % densified; forging punch fillet
+        +1.2 % / +0.3 %).
+        """
+        solver = self.solver
+        disc = solver.disc
+        efg, nfe = disc.efg, disc.n_fe_local
+        comm = solver.comm
+        cells = np.vstack(comm.allgather(efg.cells[n_old_cells:]))
+        if len(cells) == 0:
+            return 0
+        x = efg.x
+        x0 = self._reference()
+        x0_efg = np.empty((efg.n, 2))
+        x0_efg[efg.local_to_global] = x0[nfe:]
+        edges = np.sort(np.stack([cells, np.roll(cells, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
+        edges = np.unique(edges, axis=0)
+        segments = efg_boundary_segments(disc)
+        boundary_keys = np.sort(segments, axis=1) @ np.array([efg.n, 1])
+        on_boundary = np.isin(edges @ np.array([efg.n, 1]), boundary_keys)
+        rows = np.vstack([np.column_stack([edges[:, 0], np.where(on_boundary, edges[:, 1], -1)]),
+                          np.column_stack([cells[:, 0], np.full(len(cells), -1)])])
+        points = np.vstack([0.5 * (x[edges[:, 0]] + x[edges[:, 1]]), x[cells].mean(axis=1)])
+        reference = np.vstack([0.5 * (x0_efg[edges[:, 0]] + x0_efg[edges[:, 1]]), x0_efg[cells].mean(axis=1)])
+        spacing = np.concatenate([np.linalg.norm(x[edges[:, 1]] - x[edges[:, 0]], axis=1),
+                                  np.linalg.norm(x[cells[:, 2]] - x[cells[:, 0]], axis=1)])
+        # Skip places that already hold a node (shared edges, split segments).
+        distance, _ = cKDTree(x).query(points)
+        keep = distance > 0.25 * spacing
+        rows, points, reference = rows[keep], points[keep], reference[keep]
+        if len(rows) == 0:
+            return 0
+        contact_die = np.full(len(rows), -1, dtype=np.int64)
+        split = rows[:, 1] >= 0
+        for k, flags in enumerate(solver.contact.die_active):
+            a = np.zeros(efg.n, dtype=bool)
+            a[efg.local_to_global] = flags[nfe:]
+            a = comm.allreduce((a & self._owned_efg(disc)).astype(np.int32), op=MPI.SUM) > 0
+            touch = split & (contact_die < 0) & a[rows[:, 0]] & a[np.maximum(rows[:, 1], 0)]
+            contact_die[touch] = k
+        solver._insert_nodes(rows, points, contact_die)
+        maps = solver.refinement_maps
+        x0_new = np.zeros((solver.disc.n_local, 2))
+        x0_new[maps["view_map"]] = x0
+        x0_new[maps["inserted_view"]] = reference
+        self._x0, self._x0_disc = x0_new, solver.disc
+        origin = np.full(solver.disc.efg.n, -1, np.int64)
+        origin[maps["old_to_new"]] = self._efg_origin
+        self._efg_origin = origin
+        return int(len(rows))
+
+    @staticmethod
+    def _owned_efg(disc):
+        owned = np.zeros(disc.efg.n, dtype=bool)
+        owned[disc.efg.local_to_global[: disc.efg.n_owned]] = True
+        return owned
 
     def _reference(self):
         """(n_local, 2) reference positions of the current view's nodes (mm).

@@ -207,13 +207,6 @@ class Discretization:
         bg_lists = comm.allgather(my_bg)
         bg_cells = np.vstack(bg_lists)
         bg_owner = np.concatenate([np.full(len(c), r, np.int32) for r, c in enumerate(bg_lists)])
-        # Supports reaching across the interface layer: vertices of background cells
-        # that touch the EFG boundary (the connective layer in a first event).
-        gamma = np.zeros(efg.n, dtype=bool)
-        gamma[new_id[np.flatnonzero(layers.efg_boundary_nodes)]] = True
-        near = gamma[bg_cells].any(axis=1)
-        efg.interface_nodes[np.unique(bg_cells[near])] = True
-        efg.update_radii()
 
         maps = {"layers": layers, "old_uid": old_uid, "n_fe_global": n_fe_global, "union_efg": union_efg,
                 "old_background_rows": np.arange(len(old_bg)),
@@ -282,6 +275,7 @@ class Discretization:
                    interface_cells=interface_cells, interface_vertices=interface_vertices,
                    boundary=(edges, edge_owned))
         disc.parent = old            # the submesh needs its parent meshes alive
+        efg.update_radii(disc.interface_cover_points())
         return disc, layers, maps
 
     # -- what exists ------------------------------------------------------------
@@ -434,7 +428,7 @@ class Discretization:
         if x is not None:
             self.set_coordinates(x)
         efg = self.efg
-        efg.update_radii()
+        efg.update_radii(self.interface_cover_points())
         blocks_of_col = self.n_fe_local + efg.global_to_local
         nb, nw = self._node_rows(1.0)
         k = nb.shape[1]
@@ -450,6 +444,22 @@ class Discretization:
         self.parts = [self._background_part(blocks_of_col)]
         if self.comm.allreduce(len(self.interface_cells), op=MPI.MAX):   # collective on every rank
             self.parts.append(self._interface_part(blocks_of_col))
+
+    def interface_cover_points(self):
+        """The points where interface cells evaluate phi (all ranks' cells, gathered), or None.
+
+        Quadrature, centre and edge points (:class:`EFGRegion` ``cell_points``),
+        not the vertices: at the far corner of a cell touching the EFG region at
+        one vertex both the ramp R and its gradient vanish, so phi is never
+        needed there (covering it would enlarge supports for nothing).
+        """
+        if self.comm.allreduce(len(self.interface_cells), op=MPI.MAX) == 0:
+            return None
+        efg = self.efg
+        corners = self.coordinates()[self.interface_vertices] if len(self.interface_cells) \
+            else np.zeros((0, 4, 2))
+        points = kernels.map_to_cells(corners, efg.N, efg.dN)[0].reshape(-1, 2)
+        return np.vstack(self.comm.allgather(points))
 
     def _with_contact_rows(self, blocks, weights, radius_factor, constrained_edges):
         """Node rows with the EFG boundary nodes' rows replaced by boundary averages."""

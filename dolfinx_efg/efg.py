@@ -31,16 +31,21 @@ import numpy as np
 import scipy.sparse
 
 from . import kernels
-from .mls import SingularMomentMatrixError, shape_functions, support_radii
+from .mls import SingularMomentMatrixError, covering_radii, shape_functions, support_radii
 
 __all__ = ["EFGRegion", "DEFAULT_ALPHA_SCALE", "DEFAULT_EFG_QUADRATURE_DEGREE"]
 
 #: Support size R_I = alpha_scale R_IJ (eq. 16); 2 is the usual EFG dilation.
 DEFAULT_ALPHA_SCALE = 2.0
-#: Support enlargement of EFG-boundary nodes: an interface cell touching the
-#: EFG region at one corner needs supports reaching its far corner (sqrt 2 h
-#: from that node, 2.1 h from the neighbouring boundary nodes).
-INTERFACE_RADIUS_FACTOR = 1.5
+#: Interface-element points are covered by three non-collinear nodes at
+#: r <= 1 / INTERFACE_COVER_MARGIN (mls.covering_radii): an interface cell
+#: touching the EFG region at one corner needs supports reaching towards its
+#: far corner, and only those few nodes get larger supports. The margin is
+#: small because every enlargement smooths the field of a small patch
+#: (forging scene, adaptive against fe up to where fe stops: 15.3 % with
+#: margin 4/3, 6.8 % with 1.15, 4.5 % with 1.1; weight of the covering node
+#: at r = 1/1.1: 1e-3 of the peak, A(x) stays well conditioned).
+INTERFACE_COVER_MARGIN = 1.1
 #: 3 x 3 Gauss points per background cell for the plastic term.
 DEFAULT_EFG_QUADRATURE_DEGREE = 4
 
@@ -91,10 +96,6 @@ class EFGRegion:
         # edge (boundary integrals of the consistent integration, kernels doc).
         self.cell_points = np.vstack([self.points, [[0.5, 0.5]], kernels.edge_rule()[0]])
         self.N, self.dN = kernels.bilinear_shape(self.cell_points)
-        #: Nodes next to the interface layer (vertices of connective cells): their
-        #: supports are enlarged by INTERFACE_RADIUS_FACTOR so that every point of
-        #: an interface cell is covered by non-collinear nodes (eq. 4 needs phi there).
-        self.interface_nodes = np.zeros(self.n, dtype=bool)
         self.owned_mask = np.zeros(self.n, dtype=bool)
         self.owned_mask[self.start:self.end] = True
         self.update_radii()
@@ -104,10 +105,25 @@ class EFGRegion:
         """Plastic-term quadrature points per background cell."""
         return len(self.weights)
 
-    def update_radii(self):
-        """Support radii of eq. 16 at the current node positions (mm)."""
+    def update_radii(self, cover_points=None):
+        """Support radii of eq. 16 at the current node positions (mm).
+
+        Args:
+            cover_points: (M, 2) points outside the nodes' own cover that eq. 4
+                evaluates phi at (interface-element vertices, centres and edge
+                midpoints, the same on every rank); the nodes next to them get
+                the smallest supports covering them (:func:`mls.covering_radii`).
+                Why not enlarge every node near the interface: in a small EFG
+                patch (an event converting one or two cells: 12 nodes) that makes
+                the MLS field nearly linear over the patch, which cannot follow
+                the shear band at a die corner (measured, extrusion scene, first
+                step after converting the ram-fillet cell: +7.0 % load against
+                FE with every connective vertex's support x1.5, +4.2 % with the
+                cover rule).
+        """
         self.radii = support_radii(self.x, self.alpha_scale, self.n_neighbours)
-        self.radii[self.interface_nodes] *= INTERFACE_RADIUS_FACTOR
+        if cover_points is not None and len(cover_points):
+            self.radii = covering_radii(self.x, self.radii, cover_points, INTERFACE_COVER_MARGIN)
 
     def set_coordinates(self, x_global):
         """Replace the node coordinates (identical on all ranks)."""

@@ -29,7 +29,7 @@ import scipy.sparse
 from scipy.spatial import cKDTree
 
 __all__ = ["DEFAULT_RCOND_THRESHOLD", "SingularMomentMatrixError", "cubic_spline_weight",
-           "support_radii", "shape_functions"]
+           "support_radii", "covering_radii", "shape_functions"]
 
 #: Default threshold on the reciprocal 1-norm condition number of the
 #: shifted-and-scaled moment matrix A(x); at or below it A(x) counts as singular.
@@ -157,6 +157,55 @@ def support_radii(nodes, alpha_scale, n_neighbours=8):
     rows = np.arange(nodes.shape[0])
     r_ij = np.where(has_match, distances[rows, first_match], distances[:, -1])
     return alpha_scale * r_ij
+
+
+def covering_radii(nodes, radii, points, margin=4.0 / 3.0, n_candidates=8, min_sine=0.2):
+    """Support radii enlarged just enough to cover given points with a triangle of nodes.
+
+    For every point the two nearest nodes and the next nearest one off their
+    line (the sine of the angle it makes with them at the nearest node at least
+    ``min_sine``) must reach it at ``r <= 1 / margin`` (eq. 15); radii that are
+    too short are raised to ``margin`` times the distance, all others are kept.
+    Then A(x) (eq. 9) at the point has three non-collinear nodes of non-zero
+    weight. Used for points outside the node cloud's own cover, such as the far
+    corners of interface elements (eq. 3-4 need phi wherever the ramp R > 0),
+    so that only the few nodes next to those points get larger supports.
+
+    Args:
+        nodes: (N, 2) node coordinates, mm (N >= 3).
+        radii: (N,) support radii R_I of eq. 16, mm.
+        points: (M, 2) points to cover, mm.
+        margin: cover factor > 1 (4/3: the point sits at r <= 0.75, weight >= 0.021).
+        n_candidates: nearest nodes searched for the third, off-line one.
+        min_sine: smallest sine of the triangle angle at the nearest node.
+
+    Returns:
+        (N,) radii, each >= the given one.
+    """
+    nodes = _as_coordinates(nodes, "nodes", min_rows=3)
+    radii = np.array(radii, dtype=float).reshape(-1)
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    if radii.shape != (nodes.shape[0],):
+        raise ValueError(f"radii must have one entry per node ({nodes.shape[0]}), got shape {radii.shape}")
+    if not margin > 1.0:
+        raise ValueError(f"margin must be > 1, got {margin!r}")
+    if len(points) == 0:
+        return radii
+    k = min(int(n_candidates), nodes.shape[0])
+    distances, ids = cKDTree(nodes).query(points, k=k)
+    first = nodes[ids[:, 0]]
+    along = nodes[ids[:, 1]] - first
+    others = nodes[ids[:, 2:]] - first[:, None]
+    cross = np.abs(along[:, None, 0] * others[..., 1] - along[:, None, 1] * others[..., 0])
+    lengths = np.linalg.norm(along, axis=1)[:, None] * np.linalg.norm(others, axis=2)
+    off_line = cross > min_sine * lengths
+    # No off-line node among the candidates: the farthest one (A(x) then stays
+    # singular and shape_functions names the point).
+    third = np.where(off_line.any(axis=1), 2 + np.argmax(off_line, axis=1), k - 1)
+    rows = np.arange(len(points))
+    for column in (np.zeros_like(third), np.ones_like(third), third):
+        np.maximum.at(radii, ids[rows, column], margin * distances[rows, column])
+    return radii
 
 
 def _rcond_1norm(a_mat):

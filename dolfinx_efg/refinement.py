@@ -190,12 +190,15 @@ def insert_efg_nodes(disc, segments, points):
     their relative order). It joins the EFG node set (supports recomputed by
     eq. 16 for all nodes), and the boundary edge (a, b) becomes (a, new),
     (new, b), so contact rows, boundary weights and die capture treat it like
-    any boundary node. FE mesh, background and interface cells are unchanged.
+    any boundary node. A row ``(a, -1)`` inserts an *interior* node (owned by
+    a's owner, no edge split): EFG nodes need not be cell vertices.
+    FE mesh, background and interface cells are unchanged.
     Collective: ``segments`` and ``points`` must be the same on every rank.
 
     Args:
         disc: a :class:`Discretization` with an EFG region.
-        segments: (k, 2) global EFG id pairs (boundary segments of ``disc``).
+        segments: (k, 2) global EFG id pairs (boundary segments of ``disc``),
+            or ``(a, -1)`` for an interior node next to node a.
         points: (k, 2) coordinates of the new nodes, mm.
 
     Returns:
@@ -222,10 +225,6 @@ def insert_efg_nodes(disc, segments, points):
     starts = np.concatenate([[0], np.cumsum(np.bincount(owner, minlength=comm.size))]).astype(np.int64)
     new_efg = EFGRegion(comm, coords, starts, old_to_new[efg.cells], efg.alpha_scale, efg.quadrature_degree,
                         efg.n_neighbours)
-    # Enlarged supports stay with the nodes next to the interface layer; a new
-    # surface node gets the plain eq. 16 support.
-    new_efg.interface_nodes[old_to_new] = efg.interface_nodes
-    new_efg.update_radii()
 
     nfe = disc.n_fe_local
     view_map = np.arange(disc.n_local, dtype=np.int64)
@@ -238,21 +237,24 @@ def insert_efg_nodes(disc, segments, points):
     both = np.all(edges >= nfe, axis=1)
     g = np.full(edges.shape, -1, dtype=np.int64)
     g[both] = efg.local_to_global[edges[both] - nfe]
-    seg_keys = np.minimum(segments[:, 0], segments[:, 1]) * n_old + np.maximum(segments[:, 0], segments[:, 1])
+    on_boundary = np.flatnonzero(segments[:, 1] >= 0)      # the others are interior nodes
+    k_boundary = len(on_boundary)
+    seg = segments[on_boundary]
+    seg_keys = np.minimum(seg[:, 0], seg[:, 1]) * n_old + np.maximum(seg[:, 0], seg[:, 1])
     sort = np.argsort(seg_keys)
     edge_keys = np.minimum(g[:, 0], g[:, 1]) * n_old + np.maximum(g[:, 0], g[:, 1])
     split = np.zeros(len(edges), dtype=bool)
     pos = np.zeros(len(edges), dtype=np.int64)
-    if k:
-        pos = np.clip(np.searchsorted(seg_keys[sort], edge_keys), 0, k - 1)
+    if k_boundary:
+        pos = np.clip(np.searchsorted(seg_keys[sort], edge_keys), 0, k_boundary - 1)
         split = both & (seg_keys[sort][pos] == edge_keys)
-    mid = inserted_view[sort[pos[split]]]
+    mid = inserted_view[on_boundary[sort[pos[split]]]]
     mapped = view_map[edges]
     new_edges = np.vstack([mapped[~split],
                            np.stack([mapped[split, 0], mid], axis=1),
                            np.stack([mid, mapped[split, 1]], axis=1)])
     new_owned = np.concatenate([owned[~split], owned[split], owned[split]])
-    if comm.allreduce(int(np.count_nonzero(split & owned)), op=MPI.SUM) != k:
+    if comm.allreduce(int(np.count_nonzero(split & owned)), op=MPI.SUM) != k_boundary:
         raise RuntimeError("insert_efg_nodes: every segment must be exactly one owned boundary edge")
 
     dead_twin = None
@@ -264,6 +266,7 @@ def insert_efg_nodes(disc, segments, points):
                      else None, boundary=(new_edges, new_owned))
     new.axisymmetric = disc.axisymmetric
     new.parent = getattr(disc, "parent", None)      # the DOLFINx meshes the FE part lives on
+    new_efg.update_radii(new.interface_cover_points())   # the supports update() will use
     return new, {"view_map": view_map.astype(np.int32), "old_to_new": old_to_new, "inserted": inserted,
                  "inserted_view": inserted_view.astype(np.int32)}
 

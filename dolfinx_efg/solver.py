@@ -528,16 +528,34 @@ class RigidPlasticSolver:
         Returns:
             dict: stroke, nodes inserted, EFG nodes after.
         """
+        segments = np.asarray(segments, dtype=np.int64).reshape(-1, 2)
+        if np.any(segments < 0):
+            raise ValueError("insert_boundary_nodes(): segments are pairs of EFG node ids (>= 0)")
+        event = self._insert_nodes(segments, points, contact_die)
+        self.refinements.append(event)
+        return event
+
+    def _insert_nodes(self, segments, points, contact_die=None):
+        """New EFG nodes: on boundary segments ``(a, b)`` or interior ``(a, -1)`` (collective).
+
+        The work of :meth:`insert_boundary_nodes` (see there for the state
+        transfer) and of the conversion's node densification
+        (:meth:`dolfinx_efg.adaptive.AdaptiveConversion.densify`). An interior
+        node's Adams-Bashforth history is the MLS approximant of the old nodes'
+        previous velocities at its position (exact for linear fields).
+        """
         from .refinement import insert_efg_nodes
         old = self.disc
         if not old.has_custom:
-            raise ValueError("insert_boundary_nodes(): there is no EFG region")
+            raise ValueError("inserting EFG nodes: there is no EFG region")
         segments = np.asarray(segments, dtype=np.int64).reshape(-1, 2)
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         contact_die = (np.full(len(segments), -1) if contact_die is None
                        else np.asarray(contact_die, dtype=np.int64).reshape(-1))
         if len(points) != len(segments) or len(contact_die) != len(segments):
             raise ValueError("segments, points and contact_die must have the same length")
+        if not np.all(np.isfinite(points)):
+            raise ValueError("inserting EFG nodes: non-finite node coordinates")
         # The field "now": MLS on the current node positions (what the next step uses).
         old.update(constrained_edges=self._constrained_edges())
         efg_old, nfe = old.efg, old.n_fe_local
@@ -561,10 +579,15 @@ class RigidPlasticSolver:
             # AB2 history of a new node: the mean of its segment ends' (bounded; the
             # previous field's parameters are not stored).
             v_prev, rate_fe_prev, rate_custom_prev, dt_prev = previous
-            ends = nfe + efg_old.global_to_local[segments]
+            interior = segments[:, 1] < 0
+            ends = nfe + efg_old.global_to_local[np.maximum(segments, 0)]
             v_new = np.zeros((new.n_local, 2))
             v_new[view_map] = v_prev
             v_new[inserted_view] = 0.5 * (v_prev[ends[:, 0]] + v_prev[ends[:, 1]])
+            if np.any(interior):
+                v_prev_global = np.empty((efg_old.n, 2))
+                v_prev_global[efg_old.local_to_global] = v_prev[nfe:]
+                v_new[inserted_view[interior]] = phi_points[np.flatnonzero(interior)] @ v_prev_global
             previous = (v_new, rate_fe_prev, rate_custom_prev, dt_prev)
         rates = (self.effective_rate, self.custom_rate)
         u_fe = self.u.x.array.copy() if self.u is not None else None
@@ -586,10 +609,10 @@ class RigidPlasticSolver:
         self.contact.update_normals(new.coordinates())
         self.prepare_step_state()
         event = {"stroke_mm": self.stroke(), "nodes_inserted": int(len(segments)), "efg_nodes": new.n_efg}
-        self.refinements.append(event)
         self.refinement_maps = maps
+        split = segments[:, 1] >= 0
         self._splits = np.vstack([maps["old_to_new"][self._splits],
-                                  np.column_stack([maps["old_to_new"][segments], maps["inserted"]])])
+                                  np.column_stack([maps["old_to_new"][segments[split]], maps["inserted"][split]])])
         return event
 
     # -- state -------------------------------------------------------------------

@@ -11,6 +11,7 @@ sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")
 
 from dolfinx_efg.mls import (  # noqa: E402
     SingularMomentMatrixError,
+    covering_radii,
     cubic_spline_weight,
     shape_functions,
     support_radii,
@@ -341,3 +342,36 @@ def test_shape_functions_rejects_bad_input(change, parameter):
     with pytest.raises(ValueError, match=parameter) as info:
         shape_functions(**arguments)
     assert not isinstance(info.value, SingularMomentMatrixError)
+
+
+def test_covering_radii_reach_a_point_outside_the_cloud_with_a_triangle():
+    """A point beyond the supports gets exactly three nodes (nearest two and the next
+    off their line) reaching it at r = 1 / margin; then phi there is a valid MLS row."""
+    g = np.arange(3.0)
+    nodes = np.array([(x, y) for y in g for x in g])         # 3 x 3 grid, spacing 1 mm
+    radii = support_radii(nodes, 1.0)
+    assert np.allclose(radii, 1.0)
+    point = np.array([[3.0, 2.6]])
+    with pytest.raises(SingularMomentMatrixError):
+        shape_functions(nodes, radii, point)
+    covered = covering_radii(nodes, radii, point, margin=1.1)
+    raised = np.flatnonzero(covered > radii)
+    distance = np.linalg.norm(nodes - point, axis=1)
+    assert sorted(raised.tolist()) == sorted(np.argsort(distance)[:3].tolist())   # (2,2), (2,1), (1,2)
+    assert np.allclose(covered[raised], 1.1 * distance[raised], rtol=1e-14)
+    assert np.array_equal(np.delete(covered, raised), np.delete(radii, raised))
+    phi, dphi_dx, dphi_dy = shape_functions(nodes, covered, point)
+    assert abs(phi.sum() - 1.0) < 1e-12 and np.abs(phi @ nodes - point).max() < 1e-12
+    assert abs(dphi_dx.sum()) < 1e-12 and abs((dphi_dx @ nodes)[0, 0] - 1.0) < 1e-12
+    # Collinear nearest nodes: the third is the next one off their line.
+    row = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [1.5, 2.0]])
+    far = np.array([[1.5, -0.9]])
+    out = covering_radii(row, np.full(5, 0.5), far, margin=1.1)
+    assert out[4] == pytest.approx(1.1 * 2.9) and out[0] == 0.5 and out[3] == 0.5
+    # Points already covered at the margin change nothing.
+    wide = support_radii(nodes, 2.0)
+    assert np.array_equal(covering_radii(nodes, wide, [[1.0, 1.0], [0.5, 1.5]], margin=1.1), wide)
+    with pytest.raises(ValueError, match="margin"):
+        covering_radii(nodes, radii, point, margin=1.0)
+    with pytest.raises(ValueError, match="radii"):
+        covering_radii(nodes, radii[:4], point)

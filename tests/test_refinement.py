@@ -197,3 +197,43 @@ def test_time_series_writes_the_inserted_nodes(tmp_path_factory):
     if comm.rank == 0:
         check_efg_file(after["efg"], state["efg"])
         assert before["efg"] != after["efg"]
+
+
+def test_densify_adds_the_midpoints_and_centres_of_the_new_cells():
+    """Converting the top-row cell at x in [6, 7] of the 12 x 8 billet (1 mm cells) with
+    densify_max_cells: 6 background cells (3 x 2 with the connective layer), 12 vertices;
+    17 edge midpoints (3 on the die face, split as contact nodes) and 6 centres added.
+    A linear field stays exact on every part, and a second event there adds nothing new."""
+    fe = de.FEMesh(de.rectangular_billet(WIDTH, HEIGHT, 12, 8).mesh)
+    dies = [de.flat_die("top", HEIGHT, "down", (0.0, -1.0), 0.3), de.flat_die("bottom", 0.0, "up", friction=0.3)]
+    solver = de.RigidPlasticSolver(fe, MATERIAL, dies, [de.SymmetryPlane("centre", (WIDTH / 2, 0.0), (1.0, 0.0))])
+    monitor = AdaptiveConversion(solver, densify_max_cells=1)
+    centroids = fe.coordinates()[fe.cells[: fe.n_cells_owned]].mean(axis=1)
+    event = monitor.convert(np.all(np.abs(centroids - [6.5, 7.5]) < 0.1, axis=1))
+    assert event["cells_converted"] == 1 and event["background_cells"] == 6
+    assert event["nodes_added"] == 23 and event["efg_nodes"] == 35 == solver.disc.n_efg
+    disc = solver.disc
+    x = disc.coordinates()
+    efg_view = np.arange(disc.n_fe_local, disc.n_local)
+    face = efg_view[np.isclose(x[efg_view, 1], HEIGHT)]
+    n_face = MPI.COMM_WORLD.allreduce(int(np.count_nonzero(disc.owned[face])), op=MPI.SUM)
+    assert n_face == 7                                   # 4 vertices + 3 midpoints on the die face
+    assert np.all(solver.contact.die_active[0][face]) and np.all(disc.boundary_nodes[face])
+    segments = efg_boundary_segments(disc)
+    lengths = np.linalg.norm(np.diff(disc.efg.x[segments], axis=1)[:, 0], axis=1)
+    assert np.allclose(lengths, 0.5)                     # every EFG boundary segment was split
+    disc.update(constrained_edges=solver._constrained_edges())
+    G = np.array([[0.3, -0.1], [0.25, -0.5]])
+    u = x @ G.T + np.array([1.0, 2.0])
+    for part in disc.parts:
+        d = part["data"]
+        if d.n_cells:
+            ue = u[d.blocks]
+            assert np.allclose(np.einsum("cqk,ckj->cqj", d.phi, ue), part["points"] @ G.T + [1.0, 2.0],
+                               atol=1e-12, rtol=0)
+            assert np.allclose(np.einsum("cqki,ckj->cqji", d.grad, ue), G, atol=1e-12, rtol=0)
+    assert np.allclose(disc.node_velocity(u)[disc.owned], u[disc.owned], atol=1e-12, rtol=0)
+    load = solver.advance(0.1).load
+    assert np.isfinite(load) and load > 0
+    with pytest.raises(ValueError, match="densify_max_cells"):
+        AdaptiveConversion(solver, densify_max_cells=-1)

@@ -10,6 +10,9 @@ import demo_extrusion
 import demo_forging
 import forming_scene
 
+import dolfinx_efg as de
+from dolfinx_efg.adaptive import AdaptiveConversion
+
 
 def shared_dir(factory, name):
     path = str(factory.mktemp(name)) if MPI.COMM_WORLD.rank == 0 else None
@@ -88,7 +91,8 @@ def test_scene_rejects_bad_method(capsys):
 
 # (Not with --refine: serial and 2-rank runs can part after an insertion, 5e-5 to 6e-3
 # measured, and not reproducibly from run to run; open, README "Boundary node refinement".)
-@pytest.mark.parametrize("module, stroke, extra", [(demo_extrusion, 0.54, []), (demo_forging, 1.6, [])])
+@pytest.mark.parametrize("module, stroke, extra", [(demo_extrusion, 0.54, []), (demo_forging, 1.6, []),
+                                                   (demo_forging, 1.6, ["--densify", "8"])])
 def test_adaptive_scene_same_on_all_ranks_and_alone(module, stroke, extra):
     """Short adaptive run on COMM_WORLD and on COMM_SELF: same loads (1e-6) and conversion events.
 
@@ -110,7 +114,7 @@ def test_adaptive_scene_same_on_all_ranks_and_alone(module, stroke, extra):
         runs.append((strokes, loads, events, summary["stopped_by"]))
     (s_all, l_all, e_all, stop_all), (s_one, l_one, e_one, stop_one) = runs
     assert stop_all is None and stop_one is None
-    assert len(e_all) >= (4 if extra else 1)
+    assert len(e_all) >= 1
     assert e_all == e_one
     assert s_all.shape == s_one.shape and np.array_equal(s_all, s_one)
     assert np.max(np.abs(l_all / l_one - 1.0)) <= 1e-6
@@ -153,3 +157,26 @@ def test_box_margin_widens_the_conversion_boxes():
     assert wide["cells_converted"] > narrow["cells_converted"]
     with pytest.raises(SystemExit):
         demo_forging.parse_args(["--box-margin", "-1"])
+
+
+def test_densified_fillet_patch_follows_fe_in_its_first_step():
+    """One cell under the punch fillet converted at t = 0 (frictionless forging): with its
+    vertices as EFG nodes the patch is stiffer than the FE cells it replaces (its field is
+    smoother than the shear band at the die corner); densified (AdaptiveConversion
+    densify_max_cells) it follows FE."""
+    loads = {}
+    for mode in ("fe", "vertices", "dense"):
+        args = demo_forging.parse_args(["--method", "fe", "--friction", "0"])
+        _, solver = demo_forging.build_model(args)
+        if mode != "fe":
+            monitor = AdaptiveConversion(solver, densify_max_cells=1 if mode == "dense" else 0)
+            fe = solver.disc.fe
+            converting = de.cells_in_boxes(fe.coordinates(), fe.cells[: fe.n_cells_owned], [(8.0, 38.0, 9.5, 40.0)])
+            event = monitor.convert(converting)
+            assert event["cells_converted"] == 1
+            assert event["efg_nodes"] == (12 if mode == "vertices" else 12 + event["nodes_added"])
+        loads[mode] = solver.advance(0.4).load
+    vertices, dense = loads["vertices"] / loads["fe"] - 1.0, loads["dense"] / loads["fe"] - 1.0
+    print(f"first step against fe: vertices {vertices:+.2%}, densified {dense:+.2%}")
+    assert 0.005 < vertices < 0.03
+    assert abs(dense) < 0.5 * vertices
