@@ -204,9 +204,10 @@ class AdaptiveConversion:
         field than the bilinear cells it replaces (eq. 16 supports reach two
         node spacings), so at a die corner, where the FE field has a shear band
         one cell wide, it raises the load (measured, first step after
-        converting one ram-fillet cell of the extrusion scene at t = 0: +4.2 %
-        against FE with the vertices, -0.3 % densified; forging punch fillet
-        +1.2 % / +0.3 %).
+        converting one ram-fillet cell of the extrusion scene at t = 0: +3.2 %
+        against FE with the vertices, -0.8 % densified; forging punch fillet,
+        frictionless, +0.7 % / +0.3 %). Cost: the dense nodes' parameters have
+        near-null modes, so Newton needs about twice the iterations (README).
         """
         solver = self.solver
         disc = solver.disc

@@ -118,7 +118,7 @@ class EFGRegion:
                 the MLS field nearly linear over the patch, which cannot follow
                 the shear band at a die corner (measured, extrusion scene, first
                 step after converting the ram-fillet cell: +7.0 % load against
-                FE with every connective vertex's support x1.5, +4.2 % with the
+                FE with every connective vertex's support x1.5, +3.2 % with the
                 cover rule).
         """
         self.radii = support_radii(self.x, self.alpha_scale, self.n_neighbours)
