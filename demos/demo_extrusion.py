@@ -39,7 +39,9 @@ def parse_args(argv=None):
     parser = scene.new_parser("Axisymmetric forward-backward extrusion (dolfinx_efg)")
     scene.add_common_arguments(parser, stroke=2.84, step=0.09)
     # Larger supports than the upsetting default: the first converted region at the ram
-    # fillet is a single cell (12 EFG nodes); with alpha_scale 2 its first step diverges.
+    # fillet is a single cell (12 EFG nodes); with alpha_scale 2 its first step diverged
+    # under the old x1.5 interface supports. With the cover rule (efg.INTERFACE_COVER_MARGIN)
+    # 2 runs too and gives the same curve (adaptive against fe 9.9 %, with 2.5 10.1 %).
     parser.set_defaults(alpha_scale=2.5)
     parser.add_argument("--fillet", type=float, default=2.0, help="ram and die fillet radius (mm)")
     return scene.parse_scene_args(parser, argv, max_fillet=8.0)

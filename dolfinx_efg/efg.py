@@ -110,8 +110,8 @@ class EFGRegion:
 
         Args:
             cover_points: (M, 2) points outside the nodes' own cover that eq. 4
-                evaluates phi at (interface-element vertices, centres and edge
-                midpoints, the same on every rank); the nodes next to them get
+                evaluates phi at (the interface cells' quadrature, centre and
+                edge points, the same on every rank); the nodes next to them get
                 the smallest supports covering them (:func:`mls.covering_radii`).
                 Why not enlarge every node near the interface: in a small EFG
                 patch (an event converting one or two cells: 12 nodes) that makes
