@@ -237,3 +237,5 @@ def test_densify_adds_the_midpoints_and_centres_of_the_new_cells():
     assert np.isfinite(load) and load > 0
     with pytest.raises(ValueError, match="densify_max_cells"):
         AdaptiveConversion(solver, densify_max_cells=-1)
+    with pytest.raises(ValueError, match="pairs of EFG node ids"):   # interior rows are densify's
+        solver.insert_boundary_nodes([[0, -1]], [[6.5, 7.5]])
