@@ -50,8 +50,9 @@ class AdaptiveConversion:
             sizes (the solver's ``cell_size``, mm) before the centroid test (0: the
             paper's boxes barely enclosing the distorted cells' nodes). A larger
             EFG patch lets the meshless field relax away from the die corner:
-            measured in the forging scene, adaptive against ``fe`` at 9.6 mm +12 %
-            with margin 0, +2.4 % with margin 1 (see the README).
+            measured in the forging scene, adaptive against ``fe`` (max until fe
+            stops) 4.5 % with margin 0, 4.0 % with 1, 3.8 % with 2, at 6.3 / 7.4 /
+            10.5 s (see the README).
         densify_max_cells: an event converting at most this many cells also
             gets EFG nodes at the edge midpoints and centres of its new
             background cells (:meth:`densify`: half the node spacing in small
