@@ -60,7 +60,7 @@ def add_common_arguments(parser, stroke, step, friction=0.3):
     parser.add_argument("--densify", type=int, default=0, metavar="N",
                         help="an event converting at most N cells also gets EFG nodes at the edge midpoints "
                              "and centres of its cells (0: vertices only, the paper's rule; 8: adaptive forging "
-                             "within 3 %% of fe at about 4x the wall time)")
+                             "within 3.1 %% of fe at about 4.5x the wall time)")
     parser.add_argument("--no-output-files", action="store_true", help="skip PNGs and the time series")
     parser.add_argument("--quiet", action="store_true")
 

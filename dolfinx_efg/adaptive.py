@@ -58,7 +58,7 @@ class AdaptiveConversion:
             background cells (:meth:`densify`: half the node spacing in small
             patches); 0 (the default) converts the vertices only, the paper's
             rule. Measured, forging scene: adaptive against ``fe`` 4.5 % with 0,
-            3.5 % with 2, 3.0 % with 8, at 2x / 4x the wall time (README).
+            3.3 % with 2, 3.1 % with 8, at 2x / 4.5x the wall time (README).
     """
 
     def __init__(self, solver, criteria=None, alpha_scale=None, quadrature_degree=None,
@@ -246,6 +246,14 @@ class AdaptiveConversion:
             a = comm.allreduce((a & self._owned_efg(disc)).astype(np.int32), op=MPI.SUM) > 0
             touch = split & (contact_die < 0) & a[rows[:, 0]] & a[np.maximum(rows[:, 1], 0)]
             contact_die[touch] = k
+        # A chord midpoint on a curved die lies inside it: put the node on the surface, as
+        # boundary refinement does (the reference position stays the chord's midpoint).
+        for k, die in enumerate(solver.contact.dies):
+            cut = np.flatnonzero(contact_die == k)
+            if cut.size:
+                cut = cut[die.signed_distance(points[cut]) < 0.0]
+                if cut.size:
+                    points[cut] = die.closest(points[cut])[1]
         solver._insert_nodes(rows, points, contact_die)
         maps = solver.refinement_maps
         x0_new = np.zeros((solver.disc.n_local, 2))

@@ -17,7 +17,7 @@ Each rank owns a contiguous slice of the EFG nodes (global numbering rank
 after rank); the others are ghosts of the extra index map, so every coupling
 a rank adds is local. Shape functions are evaluated on the current
 (deformed) node positions, the support radii recomputed by eq. 16 at the
-start of every step.
+start of every step (plus the interface cover rule, :meth:`EFGRegion.update_radii`).
 
 Quadrature: the MLS integrands are rational, so Gauss rules on background
 cells are never exact; ``quadrature_degree`` (default 4: 3 x 3 points per

@@ -193,6 +193,10 @@ def covering_radii(nodes, radii, points, margin=4.0 / 3.0, n_candidates=8, min_s
         return radii
     k = min(int(n_candidates), nodes.shape[0])
     distances, ids = cKDTree(nodes).query(points, k=k)
+    # Equal distances (regular lattices) in coordinate order, not node-number order: the
+    # global numbering depends on the rank count, the chosen nodes must not.
+    order = np.lexsort((nodes[ids, 1], nodes[ids, 0], np.round(distances, 9)), axis=-1)
+    distances, ids = np.take_along_axis(distances, order, axis=1), np.take_along_axis(ids, order, axis=1)
     first = nodes[ids[:, 0]]
     along = nodes[ids[:, 1]] - first
     others = nodes[ids[:, 2:]] - first[:, None]

@@ -183,12 +183,12 @@ def select_segments(x, x_reference, segments, dies, active, criteria: Refinement
 
 
 def insert_efg_nodes(disc, segments, points):
-    """A new :class:`Discretization` with a node inserted on each given boundary segment.
+    """A new :class:`Discretization` with new EFG nodes on boundary segments or inside.
 
     Each new node is owned by the owner of its segment's first end and placed
     at the end of that rank's slice of the global EFG numbering (old nodes keep
     their relative order). It joins the EFG node set (supports recomputed by
-    eq. 16 for all nodes), and the boundary edge (a, b) becomes (a, new),
+    eq. 16 and the interface cover rule for all nodes), and the boundary edge (a, b) becomes (a, new),
     (new, b), so contact rows, boundary weights and die capture treat it like
     any boundary node. A row ``(a, -1)`` inserts an *interior* node (owned by
     a's owner, no edge split): EFG nodes need not be cell vertices.
@@ -266,7 +266,8 @@ def insert_efg_nodes(disc, segments, points):
                      else None, boundary=(new_edges, new_owned))
     new.axisymmetric = disc.axisymmetric
     new.parent = getattr(disc, "parent", None)      # the DOLFINx meshes the FE part lives on
-    new_efg.update_radii(new.interface_cover_points())   # the supports update() will use
+    # The supports the caller's shape rows need before the next update() (which recomputes them).
+    new_efg.update_radii(new.interface_cover_points())
     return new, {"view_map": view_map.astype(np.int32), "old_to_new": old_to_new, "inserted": inserted,
                  "inserted_view": inserted_view.astype(np.int32)}
 

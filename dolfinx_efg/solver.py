@@ -542,7 +542,9 @@ class RigidPlasticSolver:
         transfer) and of the conversion's node densification
         (:meth:`dolfinx_efg.adaptive.AdaptiveConversion.densify`). An interior
         node's Adams-Bashforth history is the MLS approximant of the old nodes'
-        previous velocities at its position (exact for linear fields).
+        previous velocities at its position (exact for linear fields); the
+        monitor densifies right after a conversion, whose set-up clears the
+        history, so this applies to densify() called later by a user.
         """
         from .refinement import insert_efg_nodes
         old = self.disc

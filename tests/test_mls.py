@@ -375,3 +375,18 @@ def test_covering_radii_reach_a_point_outside_the_cloud_with_a_triangle():
         covering_radii(nodes, radii, point, margin=1.0)
     with pytest.raises(ValueError, match="radii"):
         covering_radii(nodes, radii[:4], point)
+
+
+def test_covering_radii_do_not_depend_on_the_node_numbering():
+    """Ties in distance (a regular lattice) are broken by coordinates, so the same cloud
+    numbered differently (serial against parallel global ids) gets the same radii."""
+    g = np.arange(4.0)
+    nodes = np.array([(x, y) for y in g for x in g])
+    radii = support_radii(nodes, 1.0)
+    points = np.array([[-0.5, 1.5], [4.0, 4.0], [1.5, -0.7], [3.5, 1.5]])
+    reference = covering_radii(nodes, radii, points, margin=1.1)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        perm = rng.permutation(len(nodes))
+        shuffled = covering_radii(nodes[perm], radii[perm], points, margin=1.1)
+        assert np.array_equal(shuffled, reference[perm])

@@ -180,3 +180,23 @@ def test_densified_fillet_patch_follows_fe_in_its_first_step():
     print(f"first step against fe: vertices {vertices:+.2%}, densified {dense:+.2%}")
     assert 0.005 < vertices < 0.03
     assert abs(dense) < 0.5 * vertices
+
+
+def test_densified_midpoints_on_a_fillet_start_on_the_die():
+    """Densifying cells under the punch fillet after 1.2 mm: a new contact node at a chord
+    midpoint of the arc is put on the die surface (no node starts inside a die)."""
+    args = demo_forging.parse_args(["--method", "fe"])
+    _, solver = demo_forging.build_model(args)
+    for _ in range(3):
+        solver.advance(0.4)
+    monitor = AdaptiveConversion(solver, densify_max_cells=100)
+    fe = solver.disc.fe
+    converting = de.cells_in_boxes(fe.coordinates(), fe.cells[: fe.n_cells_owned],
+                                   [(5.0, 34.0, 10.5, 40.0), (29.5, 34.0, 35.0, 40.0)])
+    event = monitor.convert(converting)
+    assert 0 < event["cells_converted"] <= 100 and event["nodes_added"] > 0
+    x = solver.disc.coordinates()
+    for k, die in enumerate(solver.contact.dies):
+        active = solver.contact.die_active[k] & solver.disc.owned
+        depth = -np.min(die.signed_distance(x[active]), initial=0.0)
+        assert MPI.COMM_WORLD.allreduce(depth, op=MPI.MAX) < 1e-9
