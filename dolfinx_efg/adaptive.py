@@ -212,15 +212,12 @@ class AdaptiveConversion:
         """
         solver = self.solver
         disc = solver.disc
-        efg, nfe = disc.efg, disc.n_fe_local
-        comm = solver.comm
-        cells = np.vstack(comm.allgather(efg.cells[n_old_cells:]))
+        efg = disc.efg
+        cells = np.vstack(solver.comm.allgather(efg.cells[n_old_cells:]))
         if len(cells) == 0:
             return 0
         x = efg.x
-        x0 = self._reference()
-        x0_efg = np.empty((efg.n, 2))
-        x0_efg[efg.local_to_global] = x0[nfe:]
+        x0, x0_efg = self._reference_with_efg()
         edges = np.sort(np.stack([cells, np.roll(cells, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
         edges = np.unique(edges, axis=0)
         segments = efg_boundary_segments(disc)
@@ -240,21 +237,42 @@ class AdaptiveConversion:
             return 0
         contact_die = np.full(len(rows), -1, dtype=np.int64)
         split = rows[:, 1] >= 0
-        for k, flags in enumerate(solver.contact.die_active):
-            a = np.zeros(efg.n, dtype=bool)
-            a[efg.local_to_global] = flags[nfe:]
-            a = comm.allreduce((a & self._owned_efg(disc)).astype(np.int32), op=MPI.SUM) > 0
+        for k, a in enumerate(self._efg_contact_flags()):
             touch = split & (contact_die < 0) & a[rows[:, 0]] & a[np.maximum(rows[:, 1], 0)]
             contact_die[touch] = k
         # A chord midpoint on a curved die lies inside it: put the node on the surface, as
         # boundary refinement does (the reference position stays the chord's midpoint).
         for k, die in enumerate(solver.contact.dies):
             cut = np.flatnonzero(contact_die == k)
-            if cut.size:
-                cut = cut[die.signed_distance(points[cut]) < 0.0]
-                if cut.size:
-                    points[cut] = die.closest(points[cut])[1]
+            inside = cut[die.signed_distance(points[cut]) < 0.0]
+            points[inside] = die.closest(points[inside])[1]
         solver._insert_nodes(rows, points, contact_die)
+        self._follow_insertion(x0, reference)
+        return int(len(rows))
+
+    def _reference_with_efg(self):
+        """Reference positions of the view's nodes, and of the EFG nodes in global order (mm)."""
+        disc = self.solver.disc
+        x0 = self._reference()
+        x0_efg = np.empty((disc.efg.n, 2))
+        x0_efg[disc.efg.local_to_global] = x0[disc.n_fe_local:]
+        return x0, x0_efg
+
+    def _efg_contact_flags(self):
+        """Per die, (n_efg,) contact flags of the EFG nodes in global order (replicated:
+        every rank holds every EFG node, owners decide and refresh the others)."""
+        disc = self.solver.disc
+        flags = []
+        for active in self.solver.contact.die_active:
+            a = np.zeros(disc.efg.n, dtype=bool)
+            a[disc.efg.local_to_global] = active[disc.n_fe_local:]
+            flags.append(a)
+        return flags
+
+    def _follow_insertion(self, x0, reference):
+        """After the solver inserted EFG nodes: reference positions (old nodes keep
+        theirs, new ones get ``reference``) and initial-mesh ids (new nodes have none)."""
+        solver = self.solver
         maps = solver.refinement_maps
         x0_new = np.zeros((solver.disc.n_local, 2))
         x0_new[maps["view_map"]] = x0
@@ -263,13 +281,6 @@ class AdaptiveConversion:
         origin = np.full(solver.disc.efg.n, -1, np.int64)
         origin[maps["old_to_new"]] = self._efg_origin
         self._efg_origin = origin
-        return int(len(rows))
-
-    @staticmethod
-    def _owned_efg(disc):
-        owned = np.zeros(disc.efg.n, dtype=bool)
-        owned[disc.efg.local_to_global[: disc.efg.n_owned]] = True
-        return owned
 
     def _reference(self):
         """(n_local, 2) reference positions of the current view's nodes (mm).
@@ -305,34 +316,17 @@ class AdaptiveConversion:
         disc = solver.disc
         if self.refinement is None or not disc.has_custom:
             return None
-        x0 = self._reference()
-        efg, nfe = disc.efg, disc.n_fe_local
-        l2g = efg.local_to_global
-        x0_efg = np.empty((efg.n, 2))
-        x0_efg[l2g] = x0[nfe:]
-        active = []
-        for flags in solver.contact.die_active:
-            a = np.zeros(efg.n, dtype=bool)
-            a[l2g] = flags[nfe:]
-            active.append(a)
+        x0, x0_efg = self._reference_with_efg()
         segments = efg_boundary_segments(disc)
-        choice = select_segments(efg.x, x0_efg, segments, solver.contact.dies, active, self.refinement,
-                                 solver.cell_size)
+        choice = select_segments(disc.efg.x, x0_efg, segments, solver.contact.dies, self._efg_contact_flags(),
+                                 self.refinement, solver.cell_size)
         flagged = choice["flagged"]
         if not np.any(flagged):
             return None
         chosen = segments[flagged]
         event = solver.insert_boundary_nodes(chosen, choice["points"], choice["contact_die"])
-        maps = solver.refinement_maps
-        # Reference positions: old nodes keep theirs, a new node the midpoint of its segment's.
-        x0_new = np.zeros((solver.disc.n_local, 2))
-        x0_new[maps["view_map"]] = x0
-        x0_new[maps["inserted_view"]] = 0.5 * (x0_efg[chosen[:, 0]] + x0_efg[chosen[:, 1]])
-        self._x0, self._x0_disc = x0_new, solver.disc
-        # Initial-mesh ids of the EFG nodes (interference keys): new nodes have none.
-        origin = np.full(solver.disc.efg.n, -1, np.int64)
-        origin[maps["old_to_new"]] = self._efg_origin
-        self._efg_origin = origin
+        # A new node's reference position: the midpoint of its segment's.
+        self._follow_insertion(x0, 0.5 * (x0_efg[chosen[:, 0]] + x0_efg[chosen[:, 1]]))
         event["by_interference"] = int(np.count_nonzero(choice["by_interference"]))
         event["by_length"] = int(np.count_nonzero(choice["by_length"]))
         event["points"] = choice["points"].tolist()
