@@ -304,7 +304,7 @@ def test_adaptive_monitor_converts_barrelled_sides():
 
 def test_coupled_with_friction_follows_fe():
     """m = 0.3, plane strain, central EFG box: the coupled load follows fe within 1 %
-    (the paper billets' 50 % runs: README, 0.62 % central and 0.74 % corner box)."""
+    (the paper billets' 50 % runs: README, 0.95 % central and 0.75 % corner box)."""
     coupled = coupled_solver(friction=0.3)
     coupled.run(12.0, 0.4)
     fe = de.FEMesh(de.rectangular_billet(40.0, 40.0, 10, 10).mesh)
@@ -316,3 +316,30 @@ def test_coupled_with_friction_follows_fe():
     difference = np.max(np.abs(loads[1:] / expected[1:] - 1.0))
     print("coupled vs fe, m = 0.3: max load difference", difference)
     assert difference < 0.01
+
+
+def test_meshless_contact_separates_from_the_ends_of_its_zone():
+    """Release test of meshless nodes: a zone end uses its own force, the interior its row mean.
+
+    Top die on a full-EFG 8 x 8 billet, every top node in contact; the die pulls
+    (tensile force) at the corner x = 40 (a zone end: its side neighbour is free)
+    and at x = 30 (interior), pushes everywhere else. The interior node's row
+    mean stays compressive (its neighbours push), so it stays; the corner goes.
+    """
+    disc = de.Discretization.element_free(de.FEMesh(de.rectangular_billet(40.0, 40.0, 8, 8).mesh))[0]
+    solver = compression_solver(disc, 40.0)
+    solver.run(0.4, 0.4)             # boundary-averaged contact rows in place
+    contact = solver.contact
+    x = solver.disc.coordinates()
+    top = contact.die_active[0].copy()
+    count = lambda active: solver.comm.allreduce(int(np.count_nonzero(active & contact.owned)), op=MPI.SUM)
+    assert count(top) == 9
+    pulled = top & (np.isclose(x[:, 0], 40.0, atol=0.5) | np.isclose(x[:, 0], 30.0, atol=0.5))
+    assert count(pulled) == 2
+    normal = contact.die_normal[0]
+    pressure = np.where(pulled, -0.5, 1.0) * top
+    released = contact.release_tensile([normal * pressure[:, None], np.zeros_like(normal)])
+    assert released == 1
+    kept = contact.die_active[0]
+    assert count(kept & np.isclose(x[:, 0], 30.0, atol=0.5)) == 1
+    assert count(kept & np.isclose(x[:, 0], 40.0, atol=0.5)) == 0

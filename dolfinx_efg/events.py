@@ -1,0 +1,278 @@
+"""Adaptive events of a running solve: conversion (paper Fig. 3) and EFG node insertion.
+
+The state transfer of :meth:`RigidPlasticSolver.convert` (FE cells become EFG
+background cells) and of the boundary node refinement and densification
+(:meth:`RigidPlasticSolver.insert_boundary_nodes`): velocities, strain history,
+the last step's rates, contact active sets and multipliers move from the old
+discretisation to the new one, whose PETSc system is then rebuilt. A mixin of
+:class:`dolfinx_efg.solver.RigidPlasticSolver`, kept apart so the solver module
+holds the Newton solve and the step, this one what changes between steps.
+"""
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+
+from .discretization import Discretization
+
+__all__ = ["AdaptiveEvents"]
+
+
+def _bilinear_transfer(from_points, to_points):
+    """(n_to, 4) matrix: bilinear interpolation through values at 4 tensor Gauss points."""
+    a = np.unique(np.round(from_points[:, 0], 12))
+    if a.size != 2:
+        raise ValueError("strain transfer expects 2 x 2 tensor Gauss points")
+    lo, hi = a
+
+    def lagrange(t):
+        return np.stack([(hi - t) / (hi - lo), (t - lo) / (hi - lo)], axis=1)
+
+    lx_to, ly_to = lagrange(to_points[:, 0]), lagrange(to_points[:, 1])
+    ix = np.isclose(from_points[:, 0], hi).astype(int)
+    iy = np.isclose(from_points[:, 1], hi).astype(int)
+    return lx_to[:, ix] * ly_to[:, iy]
+
+
+class AdaptiveEvents:
+    """Conversion and node insertion on a :class:`dolfinx_efg.solver.RigidPlasticSolver` (mixin)."""
+
+    def convert(self, converting, alpha_scale=None, quadrature_degree=None):
+        """A conversion event on the current geometry (paper Fig. 3); the run goes on.
+
+        The DOLFINx cells flagged in ``converting`` plus one connective layer
+        become EFG background cells, their vertices EFG nodes (joining those of
+        earlier events), the retained cells touching EFG nodes interface cells
+        (:meth:`Discretization.grow`). State transfer, documented rule:
+
+        * effective strain: a cell keeps its quadrature-point history when it
+          keeps its rule (background and interface cells of earlier events); an
+          FE cell changing to the EFG rule gets the bilinear function through
+          its 2 x 2 Gauss values evaluated at the new points (same geometry).
+          Gauss rules of 2 x 2 and more integrate it exactly, so the volume
+          integral of the strain, hence the mean strain of the converted region,
+          is preserved to round-off (plastic work, a nonlinear function of the
+          strain, to the interpolation error: see the tests);
+        * velocity: new EFG parameters start from the FE nodal velocities, old
+          ones are kept (the initial guess of the next step); contact active
+          sets, normals and multipliers move with their nodes.
+
+        Args:
+            converting: (n_cells_owned,) bool over the current DOLFINx cells.
+            alpha_scale, quadrature_degree: EFG settings (defaults of
+                :class:`EFGRegion`; an existing EFG region keeps its own).
+        Returns:
+            dict: stroke, cells converted, background cells, EFG nodes, interface
+            cells (global counts).
+        """
+        from .efg import DEFAULT_ALPHA_SCALE, DEFAULT_EFG_QUADRATURE_DEGREE
+        from .kernels import quadrature_rule
+        old = self.disc
+        if not old.has_fe:
+            raise ValueError("convert(): there is no FE region left to convert")
+        fe = old.fe
+        converting = np.asarray(converting, dtype=bool)
+        if converting.shape != (fe.n_cells_owned,):
+            raise ValueError(f"converting must be a bool array over the {fe.n_cells_owned} owned DOLFINx cells")
+        if old.has_custom:
+            alpha_scale, quadrature_degree = old.efg.alpha_scale, old.efg.quadrature_degree
+        new, layers, maps = Discretization.grow(old, converting, alpha_scale or DEFAULT_ALPHA_SCALE,
+                                                quadrature_degree or DEFAULT_EFG_QUADRATURE_DEGREE)
+        if len(self._splits):
+            # Nodes of boundary refinement are no cell vertices: put them back on the boundary.
+            from .refinement import apply_splits
+            new_of_union = np.full(maps["n_fe_global"] + old.n_efg, -1, np.int64)
+            new_of_union[maps["union_efg"]] = np.arange(len(maps["union_efg"]))
+            self._splits = new_of_union[maps["n_fe_global"] + self._splits]
+            apply_splits(new, self._splits)
+        comm = self.comm
+        n_union = maps["n_fe_global"] + old.n_efg
+        old_uid, new_uid = maps["old_uid"], maps["new_uid"]
+
+        def union_array(values):
+            """Old nodal values (n_local_old, ...) -> the owners' values by union id."""
+            values = np.asarray(values, dtype=float)
+            out = np.zeros((n_union,) + values.shape[1:])
+            out[old_uid[old.owned]] = values[old.owned]
+            return comm.allreduce(out, op=MPI.SUM)
+
+        u_union = union_array(self._u_blocks())
+        u_view = u_union[new_uid]
+        u_fe = None
+        if new.has_fe:
+            u_fe = u_view[: new.n_fe_local].copy()
+            u_fe[new.dead] = 0.0
+        u_extra = u_union[maps["union_efg"]]
+        # Strain.
+        points, _ = quadrature_rule(new.efg.quadrature_degree)
+        transfer = _bilinear_transfer(self.forms.quadrature_points(), points)
+        old_interface_row = np.full(fe.n_cells_owned, -1)
+        old_interface_row[old.interface_cells] = np.arange(len(old.interface_cells))
+
+        def custom_history(old_cells, fe_field, old_parts):
+            """EFG-rule values of old DOLFINx cells (interface rows kept, FE cells transferred)."""
+            out = fe_field[old_cells] @ transfer.T
+            rows = old_interface_row[old_cells]
+            if np.any(rows >= 0):
+                out[rows >= 0] = old_parts["interface"][rows[rows >= 0]]
+            return out
+
+        # Strain and the last step's rate (the implicit hardening's reference) go the same way.
+        transferred = []
+        for fe_field, custom_fields in ((self.effective_strain, self.custom_strain),
+                                        (self.effective_rate, self.custom_rate)):
+            old_parts = {p["name"]: a for p, a in zip(old.parts, custom_fields)}
+            background = custom_history(maps["new_background_old_cells"], fe_field, old_parts)
+            if "efg" in old_parts:
+                background = np.vstack([old_parts["efg"], background])
+            field_custom, field_fe = [background], None
+            if new.has_fe:
+                field_fe = fe_field[maps["old_cell_of_new"]]
+                if comm.allreduce(len(new.interface_cells), op=MPI.MAX):
+                    field_custom.append(custom_history(maps["old_cell_of_new"][new.interface_cells], fe_field,
+                                                       old_parts))
+            transferred.append((field_fe, field_custom))
+        (strain_fe, strain_custom), (rate_fe, rate_custom) = transferred
+        contact_old = self.contact
+        dies, planes = contact_old.dies, contact_old.planes
+        active = [union_array(a.astype(float)) for a in contact_old.die_active]
+        multipliers = [union_array(m) for m in contact_old.die_multiplier]
+        self._setup_discretization(new, strain_fe, strain_custom, u_fe, u_extra)
+        if rate_fe is not None:
+            self.effective_rate = rate_fe
+        self.custom_rate = rate_custom
+        self.contact = self._new_contact(dies, planes)
+        self.contact.set_friction_state(np.zeros(new.n_local), self.friction_velocity)
+        for k in range(len(dies)):
+            self.contact.die_active[k][:] = active[k][new_uid] > 0.5
+            self.contact.die_multiplier[k][:] = multipliers[k][new_uid]
+            self.contact.die_active[k][: new.n_fe_local][new.dead] = False
+        self.contact.update_normals(new.coordinates())
+        event = {"stroke_mm": self.stroke(),
+                 "cells_converted": comm.allreduce(int(np.count_nonzero(converting)), op=MPI.SUM),
+                 "background_cells": comm.allreduce(len(new.efg.cells), op=MPI.SUM),
+                 "efg_nodes": new.n_efg,
+                 "interface_cells": comm.allreduce(len(new.interface_cells), op=MPI.SUM)}
+        self.conversions.append(event)
+        self.conversion_maps = maps
+        # The previous rates came from the FE field: the new discretisation's first
+        # solve has no consistent reference (see _hardening_coefficients).
+        self._explicit_hardening_steps = 1
+        return event
+
+    def insert_boundary_nodes(self, segments, points, contact_die=None):
+        """Boundary node refinement (paper section 3): new EFG nodes on boundary segments; the run goes on.
+
+        :func:`dolfinx_efg.refinement.insert_efg_nodes` adds one EFG node per
+        segment and splits the segment; cells, FE dofs and strain history are
+        unchanged, the PETSc system is rebuilt with the new extra dofs. State
+        transfer, documented rule:
+
+        * velocity (the Newton guess of the next step): old EFG parameters are
+          kept; the new nodes' parameters solve ``sum_J phi_J(x_m) u_J = v(x_m)``
+          at the k new nodes (k x k), so the velocity at a new node is the MLS
+          interpolation of the current field at its position; elsewhere the
+          field changes by the new nodes' share of the partition of unity;
+        * Adams-Bashforth history: the previous node velocities are kept; a new
+          node's is the mean of its segment ends';
+        * contact: active sets, multipliers and symmetry-plane sets move with
+          their nodes; a new node is a contact node of ``contact_die`` (if >= 0)
+          with a zero multiplier, as a newly captured node; a new node on a
+          symmetry plane joins it.
+
+        Args:
+            segments: (k, 2) global EFG id pairs of boundary segments, the same
+                on every rank (:func:`dolfinx_efg.refinement.efg_boundary_segments`).
+            points: (k, 2) new node coordinates, mm.
+            contact_die: (k,) index of the die each new node touches, -1 none.
+        Returns:
+            dict: stroke, nodes inserted, EFG nodes after.
+        """
+        segments = np.asarray(segments, dtype=np.int64).reshape(-1, 2)
+        if np.any(segments < 0):
+            raise ValueError("insert_boundary_nodes(): segments are pairs of EFG node ids (>= 0)")
+        event = self._insert_nodes(segments, points, contact_die)
+        self.refinements.append(event)
+        return event
+
+    def _insert_nodes(self, segments, points, contact_die=None):
+        """New EFG nodes: on boundary segments ``(a, b)`` or interior ``(a, -1)`` (collective).
+
+        The work of :meth:`insert_boundary_nodes` (see there for the state
+        transfer) and of the conversion's node densification
+        (:meth:`dolfinx_efg.adaptive.AdaptiveConversion.densify`). An interior
+        node's Adams-Bashforth history is the MLS approximant of the old nodes'
+        previous velocities at its position (exact for linear fields); the
+        monitor densifies right after a conversion, whose set-up clears the
+        history, so this applies to densify() called later by a user.
+        """
+        from .refinement import insert_efg_nodes
+        old = self.disc
+        if not old.has_custom:
+            raise ValueError("inserting EFG nodes: there is no EFG region")
+        segments = np.asarray(segments, dtype=np.int64).reshape(-1, 2)
+        points = np.asarray(points, dtype=float).reshape(-1, 2)
+        contact_die = (np.full(len(segments), -1) if contact_die is None
+                       else np.asarray(contact_die, dtype=np.int64).reshape(-1))
+        if len(points) != len(segments) or len(contact_die) != len(segments):
+            raise ValueError("segments, points and contact_die must have the same length")
+        if not np.all(np.isfinite(points)):
+            raise ValueError("inserting EFG nodes: non-finite node coordinates")
+        # The field "now": MLS on the current node positions (what the next step uses).
+        old.update(constrained_edges=self._constrained_edges())
+        efg_old, nfe = old.efg, old.n_fe_local
+        phi_points = efg_old.shape_rows(points)[0]
+        new, maps = insert_efg_nodes(old, segments, points)
+        view_map, inserted_view = maps["view_map"], maps["inserted_view"]
+        old_to_new, inserted = maps["old_to_new"], maps["inserted"]
+        # Old parameters are kept; the new ones make the velocity at the new nodes
+        # the current field there (a k x k solve, k new nodes). Reproducing every
+        # nodal velocity instead (an n x n solve with the node-row matrix) was tried
+        # and dropped: with the wide eq. 16 supports of boundary midpoints in small
+        # EFG regions that matrix is ill-conditioned and the parameters oscillate.
+        v_points = phi_points @ self.u_extra
+        u_extra = np.zeros((new.n_efg, 2))
+        u_extra[old_to_new] = self.u_extra
+        phi_new = new.efg.shape_rows(points)[0].tocsc()
+        coupling = phi_new[:, inserted].toarray()
+        u_extra[inserted] = np.linalg.solve(coupling, v_points - phi_new[:, old_to_new] @ self.u_extra)
+        previous = self._previous
+        if previous is not None:
+            # AB2 history of a new node: the mean of its segment ends' (bounded; the
+            # previous field's parameters are not stored).
+            v_prev, rate_fe_prev, rate_custom_prev, dt_prev = previous
+            interior = segments[:, 1] < 0
+            ends = nfe + efg_old.global_to_local[np.maximum(segments, 0)]
+            v_new = np.zeros((new.n_local, 2))
+            v_new[view_map] = v_prev
+            v_new[inserted_view] = 0.5 * (v_prev[ends[:, 0]] + v_prev[ends[:, 1]])
+            if np.any(interior):
+                v_prev_global = np.empty((efg_old.n, 2))
+                v_prev_global[efg_old.local_to_global] = v_prev[nfe:]
+                v_new[inserted_view[interior]] = phi_points[np.flatnonzero(interior)] @ v_prev_global
+            previous = (v_new, rate_fe_prev, rate_custom_prev, dt_prev)
+        rates = (self.effective_rate, self.custom_rate)
+        u_fe = self.u.x.array.copy() if self.u is not None else None
+        contact_old = self.contact
+        self._setup_discretization(new, self.effective_strain, self.custom_strain, u_fe, u_extra)
+        self.effective_rate, self.custom_rate = rates
+        self._previous = previous
+        self.contact = self._new_contact(contact_old.dies, contact_old.planes)
+        for k in range(len(contact_old.dies)):
+            self.contact.die_active[k][view_map] = contact_old.die_active[k]
+            self.contact.die_active[k][inserted_view] = contact_die == k
+            self.contact.die_multiplier[k][view_map] = contact_old.die_multiplier[k]
+        for p in range(len(contact_old.planes)):
+            joins = self.contact.plane_nodes[p][inserted_view]
+            self.contact.plane_nodes[p][:] = False
+            self.contact.plane_nodes[p][view_map] = contact_old.plane_nodes[p]
+            self.contact.plane_nodes[p][inserted_view] = joins
+            self.contact.plane_multiplier[p][view_map] = contact_old.plane_multiplier[p]
+        self.contact.update_normals(new.coordinates())
+        self.prepare_step_state()
+        event = {"stroke_mm": self.stroke(), "nodes_inserted": int(len(segments)), "efg_nodes": new.n_efg}
+        self.refinement_maps = maps
+        split = segments[:, 1] >= 0
+        self._splits = np.vstack([maps["old_to_new"][self._splits],
+                                  np.column_stack([maps["old_to_new"][segments[split]], maps["inserted"][split]])])
+        return event
