@@ -66,7 +66,8 @@ def build_model(args, comm=MPI.COMM_WORLD):
     fe_mesh = de.FEMesh(billet.mesh)
     solver = de.RigidPlasticSolver(scene.make_discretization(args, fe_mesh), material,
                                    tools(billet.y0 + billet.height, args.fillet, args.friction), planes,
-                                   axisymmetric=True, height=billet.height)
+                                   axisymmetric=True, height=billet.height,
+                                   settings=de.SolverSettings(zone_end_release=args.zone_end_release))
     return billet, solver
 
 

@@ -60,7 +60,8 @@ def build_model(args, comm=MPI.COMM_WORLD):
     planes = [de.SymmetryPlane("centre line", (20.0, 0.0), (1.0, 0.0))]
     fe_mesh = de.FEMesh(billet.mesh)
     solver = de.RigidPlasticSolver(scene.make_discretization(args, fe_mesh), material, dies, planes,
-                                   height=billet.height)
+                                   height=billet.height,
+                                   settings=de.SolverSettings(zone_end_release=args.zone_end_release))
     return billet, solver
 
 

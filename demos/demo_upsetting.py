@@ -80,6 +80,9 @@ def parse_args(argv=None):
                         help="Gauss degree of the EFG background cells (4: 3 x 3 points)")
     parser.add_argument("--efg-box", action="append", default=[], metavar="x0,y0,x1,y1",
                         help="coupled: convert the cells whose centroid is in this box (mm); may repeat")
+    parser.add_argument("--zone-end-release", action="store_true",
+                        help="release test of meshless nodes at the ends of a contact zone on their own force "
+                             "(SolverSettings.zone_end_release; off by default)")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if args.geometry not in GEOMETRIES:
@@ -143,7 +146,7 @@ def build_model(args, comm=MPI.COMM_WORLD):
     else:
         planes = [de.SymmetryPlane("centre line", (20.0, 0.0), (1.0, 0.0))]
     fe_mesh = de.FEMesh(billet.mesh)
-    settings = de.SolverSettings(penalty=args.penalty)
+    settings = de.SolverSettings(penalty=args.penalty, zone_end_release=args.zone_end_release)
     if args.method == "fe":
         discretization = fe_mesh
     elif args.method == "efg":

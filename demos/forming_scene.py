@@ -61,6 +61,9 @@ def add_common_arguments(parser, stroke, step, friction=0.3):
                         help="an event converting at most N cells also gets EFG nodes at the edge midpoints "
                              "and centres of its cells (0: vertices only, the paper's rule; 8: adaptive forging "
                              "within 3.1 %% of fe at about 4.5x the wall time)")
+    parser.add_argument("--zone-end-release", action="store_true",
+                        help="release test of meshless nodes at the ends of a contact zone on their own force "
+                             "(SolverSettings.zone_end_release; off by default)")
     parser.add_argument("--no-output-files", action="store_true", help="skip PNGs and the time series")
     parser.add_argument("--quiet", action="store_true")
 

@@ -137,6 +137,9 @@ class ContactManager:
         # Exact (eliminated) normal constraints of FE nodes on axis-aligned straight
         # dies and planes (exact_constraints); the solver switches them on.
         self.exact_nodes = False
+        # Release test of meshless zone ends on their own force (_meshless_pressure); the
+        # solver's SolverSettings.zone_end_release switches it on.
+        self.zone_end_release = False
         self._die_axis = [None if die.straight_normal is None else _axis_of(die.straight_normal)
                           for die in self.dies]
         self._plane_axis = [_axis_of(plane.normal) for plane in self.planes]
@@ -582,14 +585,20 @@ class ContactManager:
         (one block, weight 1) and constant pressures, free of the alternating
         part. Computed from replicated meshless data: the same on every rank.
 
-        Except at the ends of a contact zone (a meshless node with a boundary
-        neighbour not on this die): there the neighbour on one side carries no
-        contact force and the mean is pulled by the loaded side, so the node's
-        own force is used. Contact separates from the edges of its zone inward.
-        Measured, forging scene, the last node up the punch fillet: own force
-        -1 to -60 N/mm from 5.36 mm stroke, row mean +62 to +4, so it stayed in
-        contact 1.6 mm longer than in ``fe`` (released at 6.16 mm there), with
-        its friction on the steep fillet holding the load 2 % above.
+        Option ``zone_end_release`` (``SolverSettings.zone_end_release``, off
+        by default): at the ends of a contact zone (:meth:`_zone_ends`: a
+        meshless node with a free boundary neighbour) the neighbour on one side
+        carries no contact force and the mean is pulled by the loaded side, so
+        the node's own force is used there, as for FE nodes; not for a node
+        closing its gap in this step. Measured, forging scene, the last node up
+        the punch fillet: own force -1 to -60 N/mm from 5.36 mm stroke, row
+        mean +62 to +4, so it stays in contact 1.6 mm longer than in ``fe``
+        (released at 6.16 mm there), its friction on the steep fillet holding
+        the load 2 % above. With the option, adaptive forging follows ``fe``
+        within 3.2 % instead of 4.5 %; other scenes are unchanged. Off by
+        default: it also releases a node at the punch's fillet-wall junction in
+        the last step (-4.6 % load), which a 4x finer EFG model does not show
+        (README, Load curves).
         """
         disc = self.fe_mesh
         blocks, weights = getattr(disc, "contact_blocks", None), getattr(disc, "contact_weights", None)
@@ -610,12 +619,21 @@ class ContactManager:
         numerator = np.einsum("nk,nk->n", W, field_force[B])
         denominator = np.einsum("nk,nk->n", W, coverage[B])
         mean = numerator / np.where(denominator != 0.0, denominator, 1.0)
-        zone_end = self._zone_ends(k)[nodes]
-        full[nodes] = np.where(zone_end, full[nodes], mean)
+        if self.zone_end_release:
+            # Not a node closing its gap in this step (close_gaps): it lands on the die
+            # at the step's end and cannot leave it in the same step (measured: fold-over
+            # nodes of full-EFG upsetting were released and re-closed in every closing
+            # round, +33 % Newton iterations).
+            closing = (self.die_closing[k][nodes] != 0.0) | (self.die_activity[k][nodes] != 1.0)
+            mean = np.where(self._zone_ends(k)[nodes] & ~closing, full[nodes], mean)
+        full[nodes] = mean
         return full[idx]
 
     def _zone_ends(self, k):
-        """(n_local,) bool: contact nodes of die ``k`` with a boundary neighbour not on it (collective).
+        """(n_local,) bool: contact nodes of die ``k`` with a free boundary neighbour (collective).
+
+        A boundary neighbour not on die ``k``, across an edge that is not on a
+        symmetry plane.
 
         Meshless nodes' flags are combined over ranks (each rank sees only the
         boundary edges of its cells), so they are the same on every rank.
@@ -623,6 +641,12 @@ class ContactManager:
         disc = self.fe_mesh
         active = self.die_active[k]
         edges = disc.boundary_edges
+        # An edge along a symmetry plane (the axis in axisymmetry) is no free surface:
+        # a contact node next to it is no zone end (measured: the ram's node on the axis,
+        # whose own force (weight 2 pi r ~ 0) is noise, was released and recaptured in 14
+        # steps of full-EFG extrusion).
+        for on in self.plane_nodes:
+            edges = edges[~(on[edges[:, 0]] & on[edges[:, 1]])]
         a, b = edges[:, 0], edges[:, 1]
         end = np.zeros(disc.n_local)
         np.add.at(end, a[active[a] & ~active[b]], 1.0)

@@ -105,6 +105,8 @@ class FEMesh:
         ``values`` (n_local,) or (n_local, k) holds each rank's partial sums.
         """
         values = np.asarray(values, dtype=np.float64)
+        if self.comm.size == 1:          # no ghosts: nothing to exchange (called every step)
+            return values.copy()
         bs = 1 if values.ndim == 1 else values.shape[1]
         vec = self._vector(bs)
         vec.array[:] = values.ravel()
@@ -129,6 +131,8 @@ class FEMesh:
     def owner_values(self, values: np.ndarray) -> np.ndarray:
         """Overwrite ghost entries with their owners' values (forward scatter)."""
         values = np.asarray(values, dtype=np.float64)
+        if self.comm.size == 1:
+            return values.copy()
         bs = 1 if values.ndim == 1 else values.shape[1]
         vec = self._vector(bs)
         vec.array[:] = values.ravel()

@@ -147,6 +147,9 @@ class SolverSettings:
     exact_straight_constraints: bool = True
     #: Limiting-rate ratios below this are reached by continuation (see :meth:`RigidPlasticSolver.newton`).
     continuation_ratio: float = 1e-2
+    #: Release test of meshless nodes at the ends of a contact zone on their own force instead
+    #: of their row mean (:meth:`dolfinx_efg.contact.ContactManager._meshless_pressure`).
+    zone_end_release: bool = False
 
     def __post_init__(self):
         positive = ("penalty", "limiting_rate_ratio", "contact_penalty", "friction_velocity_ratio",
@@ -269,6 +272,7 @@ class RigidPlasticSolver(AdaptiveEvents):
         contact = ContactManager(self.disc, dies, planes, self.axisymmetric, tolerance)
         contact.set_penalty(self.alpha, self.disc.coordinates(), self.cell_size, self.settings.contact_penalty)
         contact.exact_nodes = self.settings.exact_straight_constraints
+        contact.zone_end_release = self.settings.zone_end_release
         return contact
 
     def _setup_discretization(self, disc, strain_fe=None, strain_custom=None, u_fe=None, u_extra=None):

@@ -318,16 +318,18 @@ def test_coupled_with_friction_follows_fe():
     assert difference < 0.01
 
 
-def test_meshless_contact_separates_from_the_ends_of_its_zone():
-    """Release test of meshless nodes: a zone end uses its own force, the interior its row mean.
+@pytest.mark.parametrize("zone_end_release", [False, True])
+def test_meshless_contact_separates_from_the_ends_of_its_zone(zone_end_release):
+    """Release test of meshless nodes: row means; with zone_end_release a zone end uses its own force.
 
     Top die on a full-EFG 8 x 8 billet, every top node in contact; the die pulls
     (tensile force) at the corner x = 40 (a zone end: its side neighbour is free)
     and at x = 30 (interior), pushes everywhere else. The interior node's row
-    mean stays compressive (its neighbours push), so it stays; the corner goes.
+    mean stays compressive (its neighbours push), so it stays; the corner goes
+    with ``zone_end_release`` and stays without (its row mean is compressive too).
     """
     disc = de.Discretization.element_free(de.FEMesh(de.rectangular_billet(40.0, 40.0, 8, 8).mesh))[0]
-    solver = compression_solver(disc, 40.0)
+    solver = compression_solver(disc, 40.0, settings=de.SolverSettings(zone_end_release=zone_end_release))
     solver.run(0.4, 0.4)             # boundary-averaged contact rows in place
     contact = solver.contact
     x = solver.disc.coordinates()
@@ -339,7 +341,37 @@ def test_meshless_contact_separates_from_the_ends_of_its_zone():
     normal = contact.die_normal[0]
     pressure = np.where(pulled, -0.5, 1.0) * top
     released = contact.release_tensile([normal * pressure[:, None], np.zeros_like(normal)])
-    assert released == 1
+    assert released == int(zone_end_release)
     kept = contact.die_active[0]
     assert count(kept & np.isclose(x[:, 0], 30.0, atol=0.5)) == 1
-    assert count(kept & np.isclose(x[:, 0], 40.0, atol=0.5)) == 0
+    assert count(kept & np.isclose(x[:, 0], 40.0, atol=0.5)) == 1 - int(zone_end_release)
+
+
+def test_zone_ends_exclude_the_axis_and_closing_nodes():
+    """zone_end_release: the node on the axis (its edge down the axis is no free surface) and
+    a node closing its gap in the step keep the row-mean test; the outer corner does not."""
+    fe = de.FEMesh(de.rectangular_billet(20.0, 20.0, 8, 8).mesh)
+    disc = de.Discretization.element_free(fe)[0]
+    dies = [de.flat_die("top", 20.0, "down", (0.0, -1.0)), de.flat_die("bottom", 0.0, "up")]
+    axis = [de.SymmetryPlane("axis", (0.0, 0.0), (1.0, 0.0))]
+    solver = de.RigidPlasticSolver(disc, MATERIAL, dies, axis, axisymmetric=True,
+                                   settings=de.SolverSettings(zone_end_release=True))
+    solver.run(0.4, 0.4)
+    contact = solver.contact
+    x = solver.disc.coordinates()
+    top = contact.die_active[0].copy()
+    count = lambda active: solver.comm.allreduce(int(np.count_nonzero(active & contact.owned)), op=MPI.SUM)
+    at = lambda r: top & np.isclose(x[:, 0], r, atol=0.5)
+    assert count(top) == 9 and count(at(0.0)) == 1 and count(at(20.0)) == 1
+    ends = contact._zone_ends(0)
+    assert count(ends & top) == 1 and count(ends & at(20.0)) == 1      # the axis node is no zone end
+    normal = contact.die_normal[0]
+    pressure = np.where(at(0.0) | at(20.0), -0.5, 1.0) * top
+    reactions = [normal * pressure[:, None], np.zeros_like(normal)]
+    state = contact.state()
+    contact.die_activity[0][at(20.0)] = 0.5          # as close_gaps marks a node joining in this step
+    assert contact.release_tensile(reactions) == 0
+    contact.restore(state)
+    contact.die_activity[0][:] = 1.0
+    assert contact.release_tensile(reactions) == 1
+    assert count(contact.die_active[0] & at(20.0)) == 0 and count(contact.die_active[0] & at(0.0)) == 1
