@@ -635,8 +635,8 @@ class ContactManager:
         A boundary neighbour not on die ``k``, across an edge that is not on a
         symmetry plane.
 
-        Meshless nodes' flags are combined over ranks (each rank sees only the
-        boundary edges of its cells), so they are the same on every rank.
+        Flags are combined over ranks (each rank sees only the boundary edges
+        of its cells), so they are the same on every rank.
         """
         disc = self.fe_mesh
         active = self.die_active[k]
@@ -651,9 +651,7 @@ class ContactManager:
         end = np.zeros(disc.n_local)
         np.add.at(end, a[active[a] & ~active[b]], 1.0)
         np.add.at(end, b[active[b] & ~active[a]], 1.0)
-        nfe = disc.n_fe_local
-        end[nfe:] = disc._efg_allreduce(end[nfe:])
-        return end > 0.0
+        return disc.sum_to_owners(end) > 0.0
 
     def die_forces(self, reactions) -> list:
         """Total force (2-vector) of each die on the billet, summed over ranks.
