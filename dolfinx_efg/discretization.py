@@ -39,6 +39,7 @@ from .efg import DEFAULT_ALPHA_SCALE, DEFAULT_EFG_QUADRATURE_DEGREE, EFGRegion
 from .fe_mesh import FEMesh
 from .interface import interface_shape_rows
 from .regions import CellType, classify_layers
+from .topology import edge_keys
 
 __all__ = ["Discretization", "FE_TAG", "INTERFACE_TAG", "PATTERN_RADIUS_MARGIN"]
 
@@ -46,11 +47,6 @@ FE_TAG, INTERFACE_TAG = 1, 2
 #: Couplings are declared for supports this much larger than the current
 #: ones, so nodes can move for many steps before the pattern must be rebuilt.
 PATTERN_RADIUS_MARGIN = 1.3
-
-
-def _edge_keys(a, b, n):
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    return lo.astype(np.int64) * n + hi
 
 
 class Discretization:
@@ -216,7 +212,7 @@ class Discretization:
         bg_edges = np.stack([bg_cells, np.roll(bg_cells, -1, axis=1)], axis=2).reshape(-1, 2)
         bg_edge_owner = np.repeat(bg_owner, 4)
         n_efg = efg.n
-        bg_keys = _edge_keys(bg_edges[:, 0], bg_edges[:, 1], n_efg)
+        bg_keys = edge_keys(bg_edges[:, 0], bg_edges[:, 1], n_efg)
         unique, edge_counts = np.unique(bg_keys, return_counts=True)
         once = np.isin(bg_keys, unique[edge_counts == 1])
         retained = layers.retained_cells[my_first: my_first + fe.n_cells_owned]
@@ -258,13 +254,13 @@ class Discretization:
         fe_edges = sub_fe.boundary_edges.astype(np.int64)
         twin_e = dead_twin[fe_edges]
         both_dead = np.all(twin_e >= 0, axis=1)
-        keys = _edge_keys(twin_e[:, 0], twin_e[:, 1], n_efg)
+        keys = edge_keys(twin_e[:, 0], twin_e[:, 1], n_efg)
         shared_with_bg = both_dead & np.isin(keys, bg_keys)
         fe_view = np.where(twin_e >= 0, block_of_efg[np.maximum(twin_e, 0)], fe_edges)
         keep = ~shared_with_bg
         if_edges = np.stack([twin, np.roll(twin, -1, axis=1)], axis=2).reshape(-1, 2)
         if_edges = if_edges[np.all(if_edges >= 0, axis=1)]
-        if_keys = np.concatenate(comm.allgather(_edge_keys(if_edges[:, 0], if_edges[:, 1], n_efg)))
+        if_keys = np.concatenate(comm.allgather(edge_keys(if_edges[:, 0], if_edges[:, 1], n_efg)))
         bg_boundary = once & ~np.isin(bg_keys, if_keys)
         bg_view = block_of_efg[bg_edges[bg_boundary]]
         edges = np.vstack([fe_view[keep], bg_view])

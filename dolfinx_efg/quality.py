@@ -19,6 +19,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from .topology import edge_keys
+
 SignedDistance = Callable[[np.ndarray], np.ndarray]
 """f(points (n, 2) mm) -> (n,) signed distance to the die in mm, < 0 inside."""
 
@@ -210,12 +212,10 @@ def interference_per_cell(cells, edges, interference) -> np.ndarray:
     if edges.shape[0] == 0 or cells.shape[0] == 0:
         return np.zeros(cells.shape[0])
     base = int(max(cells.max(), edges.max())) + 1
-    edge_keys = edges.min(axis=1) * base + edges.max(axis=1)
-    unique_keys, inverse = np.unique(edge_keys, return_inverse=True)
+    unique_keys, inverse = np.unique(edge_keys(edges[:, 0], edges[:, 1], base), return_inverse=True)
     key_values = np.full(unique_keys.shape, -np.inf)
     np.maximum.at(key_values, inverse, interference)        # duplicates: keep max
-    a, b = cells, np.roll(cells, -1, axis=1)
-    cell_keys = np.minimum(a, b) * base + np.maximum(a, b)   # (n_cells, 4)
+    cell_keys = edge_keys(cells, np.roll(cells, -1, axis=1), base)   # (n_cells, 4)
     pos = np.clip(np.searchsorted(unique_keys, cell_keys), 0, len(unique_keys) - 1)
     values = np.where(unique_keys[pos] == cell_keys, key_values[pos], 0.0)
     return np.maximum(values.max(axis=1), 0.0)

@@ -48,6 +48,7 @@ import numpy as np
 from mpi4py import MPI
 
 from .efg import EFGRegion
+from .topology import edge_keys
 
 __all__ = ["RefinementCriteria", "efg_boundary_segments", "select_segments", "insert_efg_nodes", "apply_splits"]
 
@@ -113,7 +114,7 @@ def efg_boundary_segments(disc) -> np.ndarray:
     both = np.all(edges >= nfe, axis=1)
     local = efg.local_to_global[edges[both] - nfe].astype(np.int64).reshape(-1, 2)
     pairs = np.vstack(disc.comm.allgather(local)) if disc.comm.size > 1 else local
-    keys = np.minimum(pairs[:, 0], pairs[:, 1]) * efg.n + np.maximum(pairs[:, 0], pairs[:, 1])
+    keys = edge_keys(pairs[:, 0], pairs[:, 1], efg.n)
     _, first = np.unique(keys, return_index=True)     # sorted keys, first occurrence
     return pairs[first]
 
@@ -240,14 +241,14 @@ def insert_efg_nodes(disc, segments, points):
     on_boundary = np.flatnonzero(segments[:, 1] >= 0)      # the others are interior nodes
     k_boundary = len(on_boundary)
     seg = segments[on_boundary]
-    seg_keys = np.minimum(seg[:, 0], seg[:, 1]) * n_old + np.maximum(seg[:, 0], seg[:, 1])
+    seg_keys = edge_keys(seg[:, 0], seg[:, 1], n_old)
     sort = np.argsort(seg_keys)
-    edge_keys = np.minimum(g[:, 0], g[:, 1]) * n_old + np.maximum(g[:, 0], g[:, 1])
+    keys = edge_keys(g[:, 0], g[:, 1], n_old)
     split = np.zeros(len(edges), dtype=bool)
     pos = np.zeros(len(edges), dtype=np.int64)
     if k_boundary:
-        pos = np.clip(np.searchsorted(seg_keys[sort], edge_keys), 0, k_boundary - 1)
-        split = both & (seg_keys[sort][pos] == edge_keys)
+        pos = np.clip(np.searchsorted(seg_keys[sort], keys), 0, k_boundary - 1)
+        split = both & (seg_keys[sort][pos] == keys)
     mid = inserted_view[on_boundary[sort[pos[split]]]]
     mapped = view_map[edges]
     new_edges = np.vstack([mapped[~split],
@@ -293,10 +294,9 @@ def apply_splits(disc, splits):
     owned = disc.boundary_edge_owned.copy()
     # Work in global EFG ids (-1 for FE ends), convert back at the end.
     g = np.where(edges >= nfe, efg.local_to_global[np.maximum(edges - nfe, 0)], -1)
-    n = efg.n
     for a, b, m in splits:      # a conversion event: a few hundred records at most
-        key = min(a, b) * n + max(a, b)
-        rows = np.flatnonzero((np.minimum(g[:, 0], g[:, 1]) * n + np.maximum(g[:, 0], g[:, 1]) == key)
+        # (keys of the current g: earlier records of the loop split its edges)
+        rows = np.flatnonzero((edge_keys(g[:, 0], g[:, 1], efg.n) == edge_keys(a, b, efg.n))
                               & np.all(g >= 0, axis=1))
         if len(rows) == 0:
             continue

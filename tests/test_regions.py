@@ -292,3 +292,15 @@ def test_more_boxes_apply_the_3x3_test_again_inside_each_box():
     assert len(bounding_boxes(coords, cell_mask(9, 9, [(3, 4), (4, 4), (4, 5)]), cells, max_boxes=4)) == 1
     with pytest.raises(ValueError, match="max_boxes"):
         bounding_boxes(coords, mask, cells, max_boxes=0)
+
+
+def test_edge_keys_are_undirected_and_unique():
+    from dolfinx_efg.topology import edge_keys
+    a = np.array([0, 3, 1, 2, 4])
+    b = np.array([3, 0, 2, 1, 0])
+    keys = edge_keys(a, b, 5)
+    assert keys.dtype == np.int64
+    assert keys[0] == keys[1] == 3 and keys[2] == keys[3] == 7 and keys[4] == 4
+    every = edge_keys(*np.triu_indices(5, 1), 5)
+    assert len(np.unique(every)) == 10                    # distinct edges, distinct keys
+    assert edge_keys(-1, 2, 5) < 0                        # an end outside the numbering
