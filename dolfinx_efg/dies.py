@@ -158,6 +158,12 @@ class RigidDie:
     def closest(self, points: np.ndarray, displacement=None):
         """Signed distance (mm), closest points and die normals for ``points`` (n, 2).
 
+        The signed distance is the normal component of ``point - closest``: beyond
+        an end of the profile the die counts as continued along its tangent
+        there (a point past the end of a flat die but below its line is inside).
+        Make profiles reach past every point the billet can get to (the flat
+        dies of :func:`flat_die` are 2e4 mm wide, the scenes' walls 50 mm high).
+
         Args:
             displacement: die displacement from its initial position (mm);
                 defaults to the die's current displacement.

@@ -42,3 +42,10 @@ def test_broken_chain_and_bad_arguments():
         de.flat_die("top", 1.0, "down", friction=1.5)
     with pytest.raises(ValueError, match="facing"):
         de.flat_die("top", 1.0, "sideways")
+
+
+def test_profile_continues_along_its_end_tangent():
+    """Documented convention: beyond a profile's end the die continues straight."""
+    die = de.RigidDie("short", [de.Segment((10.0, 5.0), (0.0, 5.0))])     # faces down (normal -y)
+    gap = die.signed_distance(np.array([[20.0, 6.0], [20.0, 4.0], [5.0, 4.0]]))
+    assert np.allclose(gap, [-1.0, 1.0, 1.0])
