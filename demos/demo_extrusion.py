@@ -44,6 +44,7 @@ def parse_args(argv=None):
     # 2 runs too and gives the same curve (adaptive against fe 9.9 %, with 2.5 10.1 %).
     parser.set_defaults(alpha_scale=2.5)
     parser.add_argument("--fillet", type=float, default=2.0, help="ram and die fillet radius (mm)")
+    parser.add_argument("--resolution", type=int, default=1, help="refinement of the 399-node billet")
     return scene.parse_scene_args(parser, argv, max_fillet=8.0)
 
 
@@ -60,7 +61,7 @@ def tools(height, fillet, friction):
 
 
 def build_model(args, comm=MPI.COMM_WORLD):
-    billet = de.axisymmetric_billet(1, comm=comm)
+    billet = de.axisymmetric_billet(args.resolution, comm=comm)
     material = de.PowerLaw(209.0, 0.122)
     planes = [de.SymmetryPlane("axis", (0.0, 0.0), (1.0, 0.0))]
     fe_mesh = de.FEMesh(billet.mesh)

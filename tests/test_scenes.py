@@ -200,3 +200,12 @@ def test_densified_midpoints_on_a_fillet_start_on_the_die():
         active = solver.contact.die_active[k] & solver.disc.owned
         depth = -np.min(die.signed_distance(x[active]), initial=0.0)
         assert MPI.COMM_WORLD.allreduce(depth, op=MPI.MAX) < 1e-9
+
+
+@pytest.mark.parametrize("module, nodes", [(demo_forging, 41 * 41), (demo_extrusion, 41 * 37)])
+def test_scene_resolution_refines_the_billet(module, nodes):
+    """--resolution 2 splits every cell of the paper billet into 2 x 2 (the fine references of the README)."""
+    args = module.parse_args(["--method", "fe", "--resolution", "2", "--quiet", "--no-output-files"])
+    _, solver = module.build_model(args)
+    owned = solver.disc.owned
+    assert solver.comm.allreduce(int(np.count_nonzero(owned)), op=MPI.SUM) == nodes
