@@ -94,6 +94,11 @@ def check_common_arguments(parser, args):
         parser.error(f"refinement limits: {error}")
     if args.refine:
         args.refinement = criteria
+    # Both act on the EFG zone that conversion events make: refuse them where no event runs
+    # instead of ignoring them (full EFG runs on the billet's own nodes, the baseline).
+    if args.method != "adaptive" and (args.refine or args.densify):
+        parser.error(f"--refine and --densify act on the EFG zone of --method adaptive; "
+                     f"not with --method {args.method}")
 
 
 def mesh_failure(solver):

@@ -209,3 +209,12 @@ def test_scene_resolution_refines_the_billet(module, nodes):
     _, solver = module.build_model(args)
     owned = solver.disc.owned
     assert solver.comm.allreduce(int(np.count_nonzero(owned)), op=MPI.SUM) == nodes
+
+
+@pytest.mark.parametrize("method", ["fe", "efg"])
+@pytest.mark.parametrize("option", [["--refine"], ["--densify", "2"]])
+def test_zone_options_refused_without_conversion_events(method, option, capsys):
+    """--refine / --densify act on the EFG zone of adaptive runs: an error elsewhere, not a no-op."""
+    with pytest.raises(SystemExit):
+        demo_forging.parse_args(["--method", method] + option)
+    assert "--method adaptive" in capsys.readouterr().err
