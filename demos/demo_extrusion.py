@@ -68,7 +68,7 @@ def build_model(args, comm=MPI.COMM_WORLD):
     solver = de.RigidPlasticSolver(scene.make_discretization(args, fe_mesh), material,
                                    tools(billet.y0 + billet.height, args.fillet, args.friction), planes,
                                    axisymmetric=True, height=billet.height,
-                                   settings=de.SolverSettings(zone_end_release=args.zone_end_release))
+                                   settings=scene.solver_settings(args))
     return billet, solver
 
 

@@ -61,7 +61,7 @@ def build_model(args, comm=MPI.COMM_WORLD):
     fe_mesh = de.FEMesh(billet.mesh)
     solver = de.RigidPlasticSolver(scene.make_discretization(args, fe_mesh), material, dies, planes,
                                    height=billet.height,
-                                   settings=de.SolverSettings(zone_end_release=args.zone_end_release))
+                                   settings=scene.solver_settings(args))
     return billet, solver
 
 

@@ -216,6 +216,11 @@ def make_discretization(args, fe_mesh):
     return fe_mesh
 
 
+def solver_settings(args):
+    """The scenes' :class:`dolfinx_efg.SolverSettings`: the defaults plus the command-line switches."""
+    return de.SolverSettings(zone_end_release=args.zone_end_release)
+
+
 def abort_on_error():
     """Under MPI, an uncaught exception on one rank aborts the job (the others would wait in a collective)."""
     if MPI.COMM_WORLD.size == 1:

@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 from .quality import ConversionCriteria, distorted_cells, edge_interference, interference_per_cell
 from .refinement import RefinementCriteria, efg_boundary_segments, select_segments
 from .regions import bounding_boxes, cells_in_boxes
+from .topology import edge_keys
 
 __all__ = ["AdaptiveConversion"]
 
@@ -221,8 +222,8 @@ class AdaptiveConversion:
         edges = np.sort(np.stack([cells, np.roll(cells, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
         edges = np.unique(edges, axis=0)
         segments = efg_boundary_segments(disc)
-        boundary_keys = np.sort(segments, axis=1) @ np.array([efg.n, 1])
-        on_boundary = np.isin(edges @ np.array([efg.n, 1]), boundary_keys)
+        on_boundary = np.isin(edge_keys(edges[:, 0], edges[:, 1], efg.n),
+                              edge_keys(segments[:, 0], segments[:, 1], efg.n))
         rows = np.vstack([np.column_stack([edges[:, 0], np.where(on_boundary, edges[:, 1], -1)]),
                           np.column_stack([cells[:, 0], np.full(len(cells), -1)])])
         points = np.vstack([0.5 * (x[edges[:, 0]] + x[edges[:, 1]]), x[cells].mean(axis=1)])
