@@ -247,7 +247,7 @@ class AdaptiveConversion:
             cut = np.flatnonzero(contact_die == k)
             inside = cut[die.signed_distance(points[cut]) < 0.0]
             points[inside] = die.closest(points[inside])[1]
-        solver._insert_nodes(rows, points, contact_die)
+        solver.add_efg_nodes(rows, points, contact_die)
         self._follow_insertion(x0, reference)
         return int(len(rows))
 

@@ -191,20 +191,31 @@ class AdaptiveEvents:
         segments = np.asarray(segments, dtype=np.int64).reshape(-1, 2)
         if np.any(segments < 0):
             raise ValueError("insert_boundary_nodes(): segments are pairs of EFG node ids (>= 0)")
-        event = self._insert_nodes(segments, points, contact_die)
+        event = self.add_efg_nodes(segments, points, contact_die)
         self.refinements.append(event)
         return event
 
-    def _insert_nodes(self, segments, points, contact_die=None):
+    def add_efg_nodes(self, segments, points, contact_die=None):
         """New EFG nodes: on boundary segments ``(a, b)`` or interior ``(a, -1)`` (collective).
 
         The work of :meth:`insert_boundary_nodes` (see there for the state
-        transfer) and of the conversion's node densification
+        transfer; that method also logs the event in ``refinements``) and of
+        the conversion's node densification
         (:meth:`dolfinx_efg.adaptive.AdaptiveConversion.densify`). An interior
         node's Adams-Bashforth history is the MLS approximant of the old nodes'
         previous velocities at its position (exact for linear fields); the
         monitor densifies right after a conversion, whose set-up clears the
         history, so this applies to densify() called later by a user.
+
+        Args:
+            segments: (k, 2) global EFG id pairs, the same on every rank: a
+                boundary segment ``(a, b)`` that the new node splits, or
+                ``(a, -1)`` for an interior node (``a`` a nearby EFG node); the
+                new node is owned by ``a``'s rank.
+            points: (k, 2) new node coordinates, mm.
+            contact_die: (k,) index of the die each new node touches, -1 none.
+        Returns:
+            dict: stroke, nodes inserted, EFG nodes after.
         """
         from .refinement import insert_efg_nodes
         old = self.disc

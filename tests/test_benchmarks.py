@@ -3,6 +3,7 @@ import importlib.util
 import json
 import os
 
+import numpy as np
 import pytest
 
 from mpi4py import MPI
@@ -167,3 +168,60 @@ def test_docs_page_reads_targets_from_the_benchmark_files(tmp_path_factory):
     assert "stability_sweep" in text.split("## Failed runs")[1]
     assert "| forging | 50.4 | 12.0 | 4.2 | 3.1 |" in text
     assert "| 13.72 / 13.72 | - | - (fe: 0.00 mm) |" in text     # agreement not in these files
+
+
+def test_coarse_vs_fine_tracks_fold_over_and_differences(tmp_path_factory):
+    # Plane-strain upsetting with friction on the 441- and 1681-node FE billets (full
+    # 50 % reduction, a few seconds): the side nodes fold over onto the bottom die.
+    out = shared_tmp(tmp_path_factory, "coarse_vs_fine")
+    module = load("coarse_vs_fine")
+    report = module.main(["--out", out, "--cases", "upsetting", "--runs", "fe-1,fe-2"])
+    runs = report["cases"]["upsetting"]["runs"]
+    assert list(runs) == ["fe-1", "fe-2"]
+    for run in runs.values():
+        heights = np.array(run["fold_height_mm"])
+        assert len(heights) == len(run["loads"]) == 50 and run["final_stroke_mm"] == pytest.approx(20.0)
+        # A folded node stays on the die: the height never falls; nothing has folded at the start.
+        assert heights[0] == 0.0 and np.all(np.diff(heights) >= 0.0)
+        # Heights are initial node heights: multiples of the billet's node spacing.
+        spacing = 2.0 / run["resolution"]
+        assert np.allclose(heights / spacing, np.round(heights / spacing), atol=1e-9)
+    coarse, fine = runs["fe-1"]["fold_strokes_mm"], runs["fe-2"]["fold_strokes_mm"]
+    # The coarse mesh folds its first side node (2 mm up) later than the finer mesh folds
+    # the same material point.
+    assert coarse["2"] is not None and fine["2"] is not None and fine["2"] < coarse["2"]
+    d = report["cases"]["upsetting"]["differences"]["fe-1 vs fe-2"]
+    a, b = np.array(runs["fe-1"]["loads"]), np.array(runs["fe-2"]["loads"])
+    relative = np.abs(a[1:] / b[1:] - 1.0)
+    assert d["max"] == pytest.approx(relative.max()) and d["mean"] == pytest.approx(relative.mean())
+    assert 0.0 < d["max"] < 0.05
+    # The criterion needs efg-1, not run here: reported as not met, no value.
+    assert report["criteria"] == [{"case": "upsetting", "pair": "efg-1 vs fe-1", "bound": 0.02, "met": False,
+                                   "max": None}]
+    if MPI.COMM_WORLD.rank == 0:
+        with open(os.path.join(out, "coarse_vs_fine.json")) as f:
+            assert set(json.load(f)["cases"]) == {"upsetting"}
+        text = open(os.path.join(out, "coarse_vs_fine.md")).read()
+        assert f"| fe-1 vs fe-2 | {100 * d['max']:.2f} % |" in text
+        assert os.path.getsize(os.path.join(out, "coarse_vs_fine_upsetting.png")) > 10_000
+
+
+def test_fold_strokes_reads_the_first_step_past_each_mark():
+    strokes = [0.4, 0.8, 1.2, 1.6]
+    assert load("coarse_vs_fine").fold_strokes(strokes, [0.0, 2.0, 2.0, 4.5], marks=(2.0, 4.0, 6.0)) == \
+        {"2": 0.8, "4": 1.6, "6": None}
+
+
+def test_coarse_vs_fine_difference_interpolates_shifted_steps():
+    difference = load("coarse_vs_fine").difference
+    a = {"strokes_mm": [0.0, 0.4, 0.8, 1.2, 1.6], "loads": [1.0, 2.0, 3.0, 4.0, 5.0]}
+    # b cut its second step back (a step at 0.6 mm), so its later steps start at 0.6, 1.0,
+    # 1.4 mm; it stopped there: a's 1.6 mm step is beyond it.
+    b = {"strokes_mm": [0.0, 0.4 + 1e-12, 0.6, 1.0, 1.4], "loads": [9.0, 2.2, 2.5, 3.5, 4.5]}
+    d = difference(a, b)
+    assert d["steps"] == 3 and d["interpolated_steps"] == 2 and d["up_to_mm"] == 1.2
+    # 0.4 mm: b's own step; 0.8 and 1.2 mm: halfway between b's steps (3.0 and 4.0, exact).
+    relative = [abs(2.0 / 2.2 - 1.0), 0.0, 0.0]
+    assert d["max"] == pytest.approx(max(relative)) and d["at_mm"] == 0.4
+    assert d["mean"] == pytest.approx(np.mean(relative))
+    assert difference(a, {"strokes_mm": [0.0], "loads": [1.0]}) is None

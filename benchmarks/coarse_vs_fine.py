@@ -1,0 +1,338 @@
+"""The paper-billet curves of every method against finer models of the same problem (issues 3 and 5).
+
+    .venv/bin/python benchmarks/coarse_vs_fine.py --out results/coarse_vs_fine [--cases upsetting,forging,extrusion]
+                                                  [--no-fine-efg]
+
+Issues 3 and 5 ask two coarse curves to agree (``efg`` and ``fe`` within 2 % in
+plane-strain upsetting with friction m = 0.3; ``adaptive`` within 3 % of ``fe``
+and of ``efg`` in the forging and extrusion scenes). This benchmark shows how
+far each coarse curve is from finer models of the same problem, so that a
+difference between two coarse curves can be read as the sum of their own
+discretisation errors. Cases (all on the paper billets, one core, in this
+process, one after the other):
+
+* ``upsetting``: plane strain, 40 x 40 mm, m = 0.3, 50 % reduction in steps of
+  1 % of the height (``demos/demo_upsetting.py``); runs ``fe`` and ``efg`` at
+  resolution 1 (441 nodes), ``fe`` at 2 and 4 (1681, 6561 nodes) and ``efg`` at
+  2. It also records the *fold-over*: the initial height above the bottom die
+  (mm) of the highest side node (x = 0 or 40 mm at the start) in contact with
+  the bottom die after each step, and the stroke at which it first reaches 2, 4
+  and 6 mm (the heights of the 441-node billet's first three side nodes). Each
+  node folding over makes the load jump (``../shared/notes``), so the load
+  differences between two coarse curves peak where their folds land at different
+  strokes.
+* ``forging``: ``demos/demo_forging.py``; ``fe``, ``adaptive``, ``efg`` at
+  resolution 1 (441 nodes), ``fe`` and ``efg`` at 2 (1681 nodes).
+* ``extrusion``: ``demos/demo_extrusion.py``; ``fe``, ``adaptive``, ``efg`` at
+  resolution 1 (399 nodes), ``fe`` at 2 and 4 (1517, 5913 nodes), ``efg`` at 2.
+* In both scenes also ``adaptive-1-refine-zone-end-release``: the adaptive run
+  with boundary node refinement (``--refine``, the paper's rule) and the
+  zone-end release test (``--zone-end-release``), both off by default.
+
+``--no-fine-efg`` leaves out the resolution-2 EFG runs (about 8 min each);
+``--runs fe-1,efg-1`` keeps only the named runs.
+Every pair of runs "a vs b" is compared at a's steps up to b's last (the same
+steps unless a run cut one back; then b's load is interpolated between its
+steps; the first step, the dies' first touch, is skipped): max and mean
+|load_a / load_b - 1|, relative to b (the later run of the list: the finer one,
+or for the criteria the issue's baseline). ``fe`` runs stop where their mesh fails, so a comparison
+with ``fe`` ends there.
+
+Each run is saved as it finishes (``runs/<case>_<run>.json``); ``--reuse``
+reads those instead of running again. Writes ``coarse_vs_fine.json`` (per case: the runs with wall time, Newton
+iterations, final stroke, strokes and loads, fold-over strokes, and every
+pairwise difference), ``coarse_vs_fine.md`` (tables) and
+``coarse_vs_fine_<case>.png`` (curves relative to ``PLOT_REFERENCE``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+from mpi4py import MPI
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "demos"))
+
+import demo_extrusion  # noqa: E402
+import demo_forging  # noqa: E402
+import demo_upsetting  # noqa: E402
+
+#: Fold-over marks (mm above the bottom die): the first three side nodes of the 441-node billet.
+FOLD_MARKS = (2.0, 4.0, 6.0)
+
+#: The scenes' adaptive run with boundary node refinement and the zone-end release test on.
+REFINED = ("--refine", "--zone-end-release")
+
+#: (method, resolution, extra demo flags) of each case's runs; the coarse ones first.
+RUNS = {"upsetting": [("fe", 1, ()), ("efg", 1, ()), ("fe", 2, ()), ("fe", 4, ()), ("efg", 2, ())],
+        "forging": [("fe", 1, ()), ("adaptive", 1, ()), ("adaptive", 1, REFINED), ("efg", 1, ()),
+                    ("fe", 2, ()), ("efg", 2, ())],
+        "extrusion": [("fe", 1, ()), ("adaptive", 1, ()), ("adaptive", 1, REFINED), ("efg", 1, ()),
+                      ("fe", 2, ()), ("fe", 4, ()), ("efg", 2, ())]}
+
+
+#: The run each case's plot is relative to: the finest run that reaches the full stroke
+#: (forging: fe at resolution 2 stops at 7.36 mm; extrusion: fe at 4 stops at 2.02 mm).
+PLOT_REFERENCE = {"upsetting": "fe-4", "forging": "efg-2", "extrusion": "fe-2"}
+
+
+def run_name(method, resolution, flags=()):
+    """``method-resolution``, then each flag without its dashes: ``adaptive-1-refine-zone-end-release``."""
+    return "-".join([method, str(resolution)] + [flag.lstrip("-") for flag in flags])
+
+#: The issues' criteria: (case, run a, run b, bound).
+CRITERIA = [("upsetting", "efg-1", "fe-1", 0.02),
+            ("forging", "adaptive-1", "fe-1", 0.03), ("forging", "adaptive-1", "efg-1", 0.03),
+            ("extrusion", "adaptive-1", "fe-1", 0.03), ("extrusion", "adaptive-1", "efg-1", 0.03)]
+
+
+def fold_heights(solver, initial, comm):
+    """Initial height (mm) above the bottom die of the highest side node now on the bottom die.
+
+    Args:
+        solver: the upsetting solver after a step.
+        initial: (n_local, 2) node coordinates at the start (mm).
+        comm: the solver's communicator.
+    """
+    contact = solver.contact
+    bottom = [d.name for d in contact.dies].index("bottom")
+    x0, x1 = comm.allreduce(initial[:, 0].min(), op=MPI.MIN), comm.allreduce(initial[:, 0].max(), op=MPI.MAX)
+    y0 = comm.allreduce(initial[:, 1].min(), op=MPI.MIN)
+    tol = 1e-9 * max(x1 - x0, 1.0)
+    side = (np.abs(initial[:, 0] - x0) < tol) | (np.abs(initial[:, 0] - x1) < tol)
+    on_die = side & contact.die_active[bottom][: len(initial)]
+    local = float(initial[on_die, 1].max() - y0) if np.any(on_die) else 0.0
+    return comm.allreduce(local, op=MPI.MAX)
+
+
+def fold_strokes(strokes, heights, marks=FOLD_MARKS):
+    """Stroke (mm) at which the fold-over height first reaches each mark (None: never).
+
+    Args:
+        strokes: die stroke at the end of each step (mm).
+        heights: fold-over height after each step (mm), see :func:`fold_heights`.
+    """
+    strokes, heights = np.asarray(strokes, float), np.asarray(heights, float)
+    result = {}
+    for mark in marks:
+        reached = np.flatnonzero(heights >= mark - 1e-6)
+        result[f"{mark:g}"] = round(float(strokes[reached[0]]), 6) if reached.size else None
+    return result
+
+
+def shared_steps(a, b):
+    """(strokes, loads of a, loads of b, interpolated) at a's steps after the first, within b's run (mm).
+
+    Where b starts a step at the same stroke (to 1e-6 mm) its load is used;
+    where b's steps are shifted (b cut a step back, and its later steps start
+    between a's), b's load is interpolated linearly between its two steps
+    around the stroke (``interpolated`` True there). Strokes of a beyond b's
+    last step are left out (an ``fe`` run that stopped).
+    """
+    strokes_a, strokes_b = (np.round(np.asarray(r["strokes_mm"], float), 6) for r in (a, b))
+    loads_a, loads_b = np.asarray(a["loads"], float), np.asarray(b["loads"], float)
+    inside = (strokes_a > 0.0) & (strokes_a <= strokes_b[-1]) if len(strokes_b) else np.zeros(len(strokes_a), bool)
+    strokes, loads_a = strokes_a[inside], loads_a[inside]
+    j = np.searchsorted(strokes_b, strokes)
+    exact = (j < len(strokes_b)) & (strokes_b[np.minimum(j, len(strokes_b) - 1)] == strokes)
+    loads_b_at = np.interp(strokes, strokes_b, loads_b)
+    loads_b_at[exact] = loads_b[j[exact]]
+    return strokes, loads_a, loads_b_at, ~exact
+
+
+def difference(a, b):
+    """Max and mean |load_a / load_b - 1| over a's steps after the first within b's run (:func:`shared_steps`).
+
+    Returns None when there is no such step; else the max, the mean, the stroke
+    of the max, the last stroke compared (mm), the steps compared and how many
+    of them used an interpolated load of b.
+    """
+    strokes, load_a, load_b, interpolated = shared_steps(a, b)
+    if len(strokes) == 0:
+        return None
+    relative = np.abs(load_a / load_b - 1.0)
+    i = int(np.argmax(relative))
+    return {"max": float(relative[i]), "mean": float(relative.mean()), "at_mm": float(strokes[i]),
+            "up_to_mm": float(strokes[-1]), "steps": int(len(strokes)), "interpolated_steps": int(interpolated.sum())}
+
+
+def run_upsetting(method, resolution):
+    """Plane-strain upsetting, m = 0.3, 50 % reduction; the run's facts and fold-over strokes."""
+    comm = MPI.COMM_WORLD
+    args = demo_upsetting.parse_args(["--geometry", "plane-strain", "--friction", "0.3", "--reduction", "0.5",
+                                      "--method", method, "--resolution", str(resolution), "--quiet"])
+    start = time.perf_counter()
+    billet, _, solver = demo_upsetting.build_model(args, comm)
+    initial = solver.disc.coordinates().copy()
+    end_strokes, heights = [], []
+
+    def record_fold(record):
+        end_strokes.append(solver.stroke())
+        heights.append(fold_heights(solver, initial, comm))
+
+    solver.run(args.reduction * billet.height, args.step * billet.height, callback=record_fold)
+    wall = comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
+    return {"wall_s": wall, "newton_iterations": solver.total_iterations,
+            "nodes": (20 * resolution + 1) ** 2,
+            "final_stroke_mm": solver.stroke(), "stopped_by": None,
+            "strokes_mm": [float(r.stroke) for r in solver.history], "loads": [float(r.load) for r in solver.history],
+            "fold_height_mm": heights, "fold_strokes_mm": fold_strokes(end_strokes, heights)}
+
+
+def run_scene(module, method, resolution, flags=()):
+    """One paper scene run through its demo's ``main`` (no output files)."""
+    start = time.perf_counter()
+    summary, strokes, loads = module.main(["--method", method, "--resolution", str(resolution), *flags,
+                                           "--quiet", "--no-output-files"])
+    return {"wall_s": time.perf_counter() - start, "newton_iterations": summary["newton_iterations"],
+            "final_stroke_mm": summary["final_stroke_mm"], "stopped_by": summary["stopped_by"],
+            "conversions": [c["stroke_mm"] for c in summary["conversions"]],
+            "strokes_mm": [float(s) for s in strokes], "loads": [float(f) for f in loads]}
+
+
+SCENES = {"forging": demo_forging, "extrusion": demo_extrusion}
+
+
+def run_case(case, runs, log, out, reuse=False):
+    """All runs of one case and every pairwise difference (``reuse``: read runs saved in ``out/runs``)."""
+    results = {}
+    for method, resolution, flags in runs:
+        name = run_name(method, resolution, flags)
+        saved = os.path.join(out, "runs", f"{case}_{name}.json")
+        if reuse and os.path.exists(saved):
+            with open(saved) as f:
+                run = json.load(f)
+        else:
+            run = run_upsetting(method, resolution) if case == "upsetting" else \
+                run_scene(SCENES[case], method, resolution, flags)
+            run["name"], run["method"], run["resolution"], run["flags"] = name, method, resolution, list(flags)
+            if MPI.COMM_WORLD.rank == 0:
+                # Each run is kept as it finishes: a long series is not lost to a later failure.
+                os.makedirs(os.path.dirname(saved), exist_ok=True)
+                with open(saved, "w") as f:
+                    json.dump(run, f)
+        results[name] = run
+        log(f"{case:9s} {name:11s} {run['wall_s']:7.1f} s, {run['newton_iterations']:4d} its, "
+            f"to {run['final_stroke_mm']:.2f} mm" + (f", folds {run['fold_strokes_mm']}" if case == "upsetting" else ""))
+    pairs = {}
+    names = list(results)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            pairs[f"{a} vs {b}"] = difference(results[a], results[b])
+    return {"runs": results, "differences": pairs}
+
+
+def plot_case(path, case, report):
+    """Each run's load relative to the case's reference run (``PLOT_REFERENCE``), against stroke."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    runs = report["runs"]
+    fine = [r for r in runs.values() if r["resolution"] > 1]
+    if not fine:
+        return
+    reference = runs.get(PLOT_REFERENCE[case], fine[0])
+    folds = [r for r in runs.values() if "fold_height_mm" in r]
+    fig, axes = plt.subplots(1, 2 if folds else 1, figsize=(12 if folds else 7, 4), squeeze=False)
+    ax = axes[0, 0]
+    for run in runs.values():
+        strokes, loads, reference_loads, _ = shared_steps(run, reference)
+        ax.plot(strokes, 100.0 * (loads / reference_loads - 1.0), "-" if run["resolution"] == 1 else "--",
+                marker=".", label=run["name"])
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_xlabel("stroke (mm)")
+    ax.set_ylabel(f"load / {reference['name']} - 1 (%)")
+    ax.set_title(f"{case}: paper billets (resolution 1) and finer models")
+    if folds:
+        # Fold-over: initial height of the highest side node on the bottom die, at the end of each step.
+        fold_ax = axes[0, 1]
+        for run in folds:
+            strokes = np.append(run["strokes_mm"][1:], run["final_stroke_mm"])     # step ends
+            fold_ax.step(strokes, run["fold_height_mm"], where="post", label=run["name"])
+        fold_ax.set_xlabel("stroke (mm)")
+        fold_ax.set_ylabel("highest folded side node: initial height (mm)")
+        fold_ax.set_title("fold-over of the free sides onto the bottom die")
+        fold_ax.legend(fontsize=8)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_markdown(path, report):
+    """Tables: runs, fold-over strokes, criteria, every pairwise difference."""
+    pct = lambda d, key: "-" if d is None or d[key] is None else f"{100 * d[key]:.2f} %"
+    mm = lambda d, key: "-" if d is None else f"{d[key]:.2f}"
+    lines = ["# Paper-billet curves against finer models", ""]
+    for case, data in report["cases"].items():
+        lines += [f"## {case}", "", "| run | wall (s) | Newton its | final stroke (mm) | notes |", "|---|---|---|---|---|"]
+        for run in data["runs"].values():
+            notes = ""
+            if "fold_strokes_mm" in run:
+                notes = "fold-over at " + ", ".join(f"{m} mm: {'-' if s is None else f'{s:.1f}'}"
+                                                    for m, s in run["fold_strokes_mm"].items())
+            elif run.get("conversions"):
+                notes = "conversions at " + ", ".join(f"{s:.2f}" for s in run["conversions"]) + " mm"
+            if run["stopped_by"]:
+                notes += f" stopped: {run['stopped_by']}"
+            lines.append(f"| {run['name']} | {run['wall_s']:.1f} | {run['newton_iterations']} | "
+                         f"{run['final_stroke_mm']:.2f} | {notes} |")
+        lines += ["", "| pair | max | at (mm) | mean | up to (mm) |", "|---|---|---|---|---|"]
+        for pair, d in data["differences"].items():
+            lines.append(f"| {pair} | {pct(d, 'max')} | {mm(d, 'at_mm')} | {pct(d, 'mean')} | {mm(d, 'up_to_mm')} |")
+        lines += ["", f"![{case}](coarse_vs_fine_{case}.png)", ""]
+    lines += ["## The issues' criteria", "", "| case | pair | bound | measured | met |", "|---|---|---|---|---|"]
+    for c in report["criteria"]:
+        lines.append(f"| {c['case']} | {c['pair']} | {100 * c['bound']:.0f} % | {pct(c, 'max')} | "
+                     f"{'yes' if c['met'] else 'no'} |")
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", default="results/coarse_vs_fine")
+    parser.add_argument("--cases", default="upsetting,forging,extrusion")
+    parser.add_argument("--no-fine-efg", action="store_true", help="skip the resolution-2 EFG runs")
+    parser.add_argument("--reuse", action="store_true",
+                        help="read runs already saved in OUT/runs/ instead of running them again")
+    parser.add_argument("--runs", default=None,
+                        help="only these runs, e.g. fe-1,efg-1 (method-resolution; default: all of the case)")
+    args = parser.parse_args(argv)
+    comm = MPI.COMM_WORLD
+    cases = [c for c in args.cases.split(",") if c]
+    unknown = [c for c in cases if c not in RUNS]
+    if unknown:
+        parser.error(f"unknown case(s) {unknown}; choose from {sorted(RUNS)}")
+    log = (lambda text: print(text, flush=True)) if comm.rank == 0 else (lambda text: None)
+    report = {"cases": {}, "criteria": [], "ranks": comm.size}
+    for case in cases:
+        runs = [(m, r, flags) for m, r, flags in RUNS[case] if not (args.no_fine_efg and m == "efg" and r > 1)
+                and (args.runs is None or run_name(m, r, flags) in args.runs.split(","))]
+        report["cases"][case] = run_case(case, runs, log, args.out, args.reuse)
+    for case, a, b, bound in CRITERIA:
+        if case in report["cases"]:
+            runs = report["cases"][case]["runs"]
+            d = difference(runs[a], runs[b]) if a in runs and b in runs else None
+            report["criteria"].append({"case": case, "pair": f"{a} vs {b}", "bound": bound,
+                                       "met": d is not None and d["max"] <= bound, **(d or {"max": None})})
+    if comm.rank == 0:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "coarse_vs_fine.json"), "w") as f:
+            json.dump(report, f, indent=1)
+        write_markdown(os.path.join(args.out, "coarse_vs_fine.md"), report)
+        for case, data in report["cases"].items():
+            plot_case(os.path.join(args.out, f"coarse_vs_fine_{case}.png"), case, data)
+        for c in report["criteria"]:
+            log(f"criterion {c['case']} {c['pair']}: max {100 * c['max']:.2f} % (bound {100 * c['bound']:.0f} %)"
+                if c["max"] is not None else f"criterion {c['case']} {c['pair']}: no common steps")
+    return report
+
+
+if __name__ == "__main__":
+    main()
