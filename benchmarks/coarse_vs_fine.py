@@ -8,8 +8,8 @@ plane-strain upsetting with friction m = 0.3; ``adaptive`` within 3 % of ``fe``
 and of ``efg`` in the forging and extrusion scenes). This benchmark shows how
 far each coarse curve is from finer models of the same problem, so that a
 difference between two coarse curves can be read as the sum of their own
-discretisation errors. Cases (all on the paper billets, one core, in this
-process, one after the other):
+discretisation errors. Cases (the paper billets, resolution 1, and the same
+problems on finer billets; in this process, one after the other):
 
 * ``upsetting``: plane strain, 40 x 40 mm, m = 0.3, 50 % reduction in steps of
   1 % of the height (``demos/demo_upsetting.py``); runs ``fe`` and ``efg`` at
@@ -29,19 +29,30 @@ process, one after the other):
   with boundary node refinement (``--refine``, the paper's rule) and the
   zone-end release test (``--zone-end-release``), both off by default.
 
-``--no-fine-efg`` leaves out the resolution-2 EFG runs (about 8 min each);
+``--no-fine-efg`` leaves out the resolution-2 EFG runs (7-9 min each on one core);
 ``--runs fe-1,efg-1`` keeps only the named runs.
 Every pair of runs "a vs b" is compared at a's steps up to b's last (the same
 steps unless a run cut one back; then b's load is interpolated between its
 steps; the first step, the dies' first touch, is skipped): max and mean
-|load_a / load_b - 1|, relative to b (the later run of the list: the finer one,
-or for the criteria the issue's baseline). ``fe`` runs stop where their mesh fails, so a comparison
+|load_a / load_b - 1|, relative to b (the later run of the case's list; for
+the criteria the issue's baseline). Strokes of loads are step-start strokes, as
+in ``load_stroke.csv``; fold-over strokes are where a step ends (the node has
+landed). ``fe`` runs stop where their mesh fails, so a comparison
 with ``fe`` ends there.
 
 Each run is saved as it finishes (``runs/<case>_<run>.json``); ``--reuse``
-reads those instead of running again. Writes ``coarse_vs_fine.json`` (per case: the runs with wall time, Newton
+reads those instead of running again, as they are (no check of the code
+version or the rank count they were made with; delete ``runs/`` after changing
+the solver).
+
+Where two of the issues' criteria bound one run against two baselines
+(adaptive against ``fe`` and ``efg``, 3 % each), it also reports the strokes at
+which no load curve at all can meet both (the baselines more than
+(1 + 0.03) / (1 - 0.03) apart: :func:`joint_feasibility`).
+
+Writes ``coarse_vs_fine.json`` (per case: the runs with wall time, Newton
 iterations, final stroke, strokes and loads, fold-over strokes, and every
-pairwise difference), ``coarse_vs_fine.md`` (tables) and
+pairwise difference; the criteria and ``joint_criteria``), ``coarse_vs_fine.md`` (tables) and
 ``coarse_vs_fine_<case>.png`` (curves relative to ``PLOT_REFERENCE``).
 """
 from __future__ import annotations
@@ -94,18 +105,26 @@ CRITERIA = [("upsetting", "efg-1", "fe-1", 0.02),
 def fold_heights(solver, initial, comm):
     """Initial height (mm) above the bottom die of the highest side node now on the bottom die.
 
+    0.0 when no side node but the bottom corners (initial height 0) touches it.
+    Collective.
+
     Args:
         solver: the upsetting solver after a step.
-        initial: (n_local, 2) node coordinates at the start (mm).
+        initial: (n_local, 2) node coordinates of the solver's view at the start (mm).
         comm: the solver's communicator.
     """
     contact = solver.contact
     bottom = [d.name for d in contact.dies].index("bottom")
-    x0, x1 = comm.allreduce(initial[:, 0].min(), op=MPI.MIN), comm.allreduce(initial[:, 0].max(), op=MPI.MAX)
-    y0 = comm.allreduce(initial[:, 1].min(), op=MPI.MIN)
+    active = contact.die_active[bottom]
+    if len(active) != len(initial):
+        raise ValueError(f"fold_heights(): {len(initial)} initial nodes, {len(active)} in the contact sets "
+                         "(nodes were inserted?)")
+    x = initial if len(initial) else np.full((1, 2), np.nan)
+    x0, x1 = comm.allreduce(np.nanmin(x[:, 0]), op=MPI.MIN), comm.allreduce(np.nanmax(x[:, 0]), op=MPI.MAX)
+    y0 = comm.allreduce(np.nanmin(x[:, 1]), op=MPI.MIN)
     tol = 1e-9 * max(x1 - x0, 1.0)
     side = (np.abs(initial[:, 0] - x0) < tol) | (np.abs(initial[:, 0] - x1) < tol)
-    on_die = side & contact.die_active[bottom][: len(initial)]
+    on_die = side & active
     local = float(initial[on_die, 1].max() - y0) if np.any(on_die) else 0.0
     return comm.allreduce(local, op=MPI.MAX)
 
@@ -125,23 +144,34 @@ def fold_strokes(strokes, heights, marks=FOLD_MARKS):
     return result
 
 
-def shared_steps(a, b):
+def shared_steps(a, b, tolerance=1e-6):
     """(strokes, loads of a, loads of b, interpolated) at a's steps after the first, within b's run (mm).
 
-    Where b starts a step at the same stroke (to 1e-6 mm) its load is used;
-    where b's steps are shifted (b cut a step back, and its later steps start
-    between a's), b's load is interpolated linearly between its two steps
-    around the stroke (``interpolated`` True there). Strokes of a beyond b's
-    last step are left out (an ``fe`` run that stopped).
+    Strokes are step-start strokes (the load of a step is the die force at its
+    start configuration, as in ``load_stroke.csv``). Where b starts a step at
+    the same stroke (within ``tolerance`` mm) its load is used; where b's steps
+    are shifted (b cut a step back, and its later steps start between a's), b's
+    load is interpolated linearly between its two steps around the stroke
+    (``interpolated`` True there). Strokes of a outside b's steps after its
+    first (beyond the last: an ``fe`` run that stopped) are left out.
     """
-    strokes_a, strokes_b = (np.round(np.asarray(r["strokes_mm"], float), 6) for r in (a, b))
+    strokes_a, strokes_b = (np.asarray(r["strokes_mm"], float) for r in (a, b))
     loads_a, loads_b = np.asarray(a["loads"], float), np.asarray(b["loads"], float)
-    inside = (strokes_a > 0.0) & (strokes_a <= strokes_b[-1]) if len(strokes_b) else np.zeros(len(strokes_a), bool)
+    later_b = strokes_b > tolerance
+    strokes_b, loads_b = strokes_b[later_b], loads_b[later_b]
+    if len(strokes_b) == 0:
+        empty = np.zeros(0)
+        return empty, empty, empty, np.zeros(0, dtype=bool)
+    inside = (strokes_a > tolerance) & (strokes_a >= strokes_b[0] - tolerance) & \
+        (strokes_a <= strokes_b[-1] + tolerance)
     strokes, loads_a = strokes_a[inside], loads_a[inside]
-    j = np.searchsorted(strokes_b, strokes)
-    exact = (j < len(strokes_b)) & (strokes_b[np.minimum(j, len(strokes_b) - 1)] == strokes)
+    # The nearest step of b to each stroke (b's strokes are increasing).
+    right = np.clip(np.searchsorted(strokes_b, strokes), 0, len(strokes_b) - 1)
+    left = np.maximum(right - 1, 0)
+    nearest = np.where(np.abs(strokes_b[left] - strokes) < np.abs(strokes_b[right] - strokes), left, right)
+    exact = np.abs(strokes_b[nearest] - strokes) <= tolerance
     loads_b_at = np.interp(strokes, strokes_b, loads_b)
-    loads_b_at[exact] = loads_b[j[exact]]
+    loads_b_at[exact] = loads_b[nearest[exact]]
     return strokes, loads_a, loads_b_at, ~exact
 
 
@@ -159,6 +189,21 @@ def difference(a, b):
     i = int(np.argmax(relative))
     return {"max": float(relative[i]), "mean": float(relative.mean()), "at_mm": float(strokes[i]),
             "up_to_mm": float(strokes[-1]), "steps": int(len(strokes)), "interpolated_steps": int(interpolated.sum())}
+
+
+def joint_feasibility(first, second, bound):
+    """Where no load curve can be within ``bound`` of both runs (issue 5 asks adaptive for both).
+
+    A load L with |L / F - 1| <= bound and |L / E - 1| <= bound exists only
+    if max(F, E) / min(F, E) <= (1 + bound) / (1 - bound). Returns the largest
+    such ratio over the steps both runs share (:func:`shared_steps`), the
+    limit, and the strokes (mm) where the ratio exceeds it.
+    """
+    strokes, load_first, load_second, _ = shared_steps(first, second)
+    ratio = np.maximum(load_first, load_second) / np.minimum(load_first, load_second)
+    limit = (1.0 + bound) / (1.0 - bound)
+    return {"max_ratio": float(ratio.max()) if len(ratio) else None, "limit": limit,
+            "infeasible_at_mm": [float(x) for x in strokes[ratio > limit]]}
 
 
 def run_upsetting(method, resolution):
@@ -186,10 +231,11 @@ def run_upsetting(method, resolution):
 
 def run_scene(module, method, resolution, flags=()):
     """One paper scene run through its demo's ``main`` (no output files)."""
+    comm = MPI.COMM_WORLD
     start = time.perf_counter()
     summary, strokes, loads = module.main(["--method", method, "--resolution", str(resolution), *flags,
                                            "--quiet", "--no-output-files"])
-    return {"wall_s": time.perf_counter() - start, "newton_iterations": summary["newton_iterations"],
+    return {"wall_s": comm.allreduce(time.perf_counter() - start, op=MPI.MAX), "newton_iterations": summary["newton_iterations"],
             "final_stroke_mm": summary["final_stroke_mm"], "stopped_by": summary["stopped_by"],
             "conversions": [c["stroke_mm"] for c in summary["conversions"]],
             "strokes_mm": [float(s) for s in strokes], "loads": [float(f) for f in loads]}
@@ -204,14 +250,19 @@ def run_case(case, runs, log, out, reuse=False):
     for method, resolution, flags in runs:
         name = run_name(method, resolution, flags)
         saved = os.path.join(out, "runs", f"{case}_{name}.json")
-        if reuse and os.path.exists(saved):
+        comm = MPI.COMM_WORLD
+        # Rank 0 reads the saved run (its file system need not be shared) and sends it.
+        run = None
+        if reuse and comm.rank == 0 and os.path.exists(saved):
             with open(saved) as f:
                 run = json.load(f)
-        else:
+            run.setdefault("flags", list(flags))      # runs saved before the flags were recorded
+        run = comm.bcast(run)
+        if run is None:
             run = run_upsetting(method, resolution) if case == "upsetting" else \
                 run_scene(SCENES[case], method, resolution, flags)
             run["name"], run["method"], run["resolution"], run["flags"] = name, method, resolution, list(flags)
-            if MPI.COMM_WORLD.rank == 0:
+            if comm.rank == 0:
                 # Each run is kept as it finishes: a long series is not lost to a later failure.
                 os.makedirs(os.path.dirname(saved), exist_ok=True)
                 with open(saved, "w") as f:
@@ -236,7 +287,8 @@ def plot_case(path, case, report):
     fine = [r for r in runs.values() if r["resolution"] > 1]
     if not fine:
         return
-    reference = runs.get(PLOT_REFERENCE[case], fine[0])
+    # Without the case's reference run (--runs): the finest of the runs that went furthest.
+    reference = runs.get(PLOT_REFERENCE[case]) or max(fine, key=lambda r: (r["final_stroke_mm"], r["resolution"]))
     folds = [r for r in runs.values() if "fold_height_mm" in r]
     fig, axes = plt.subplots(1, 2 if folds else 1, figsize=(12 if folds else 7, 4), squeeze=False)
     ax = axes[0, 0]
@@ -279,7 +331,7 @@ def write_markdown(path, report):
             elif run.get("conversions"):
                 notes = "conversions at " + ", ".join(f"{s:.2f}" for s in run["conversions"]) + " mm"
             if run["stopped_by"]:
-                notes += f" stopped: {run['stopped_by']}"
+                notes = "; ".join(filter(None, [notes, f"stopped: {run['stopped_by']}"]))
             lines.append(f"| {run['name']} | {run['wall_s']:.1f} | {run['newton_iterations']} | "
                          f"{run['final_stroke_mm']:.2f} | {notes} |")
         lines += ["", "| pair | max | at (mm) | mean | up to (mm) |", "|---|---|---|---|---|"]
@@ -290,6 +342,16 @@ def write_markdown(path, report):
     for c in report["criteria"]:
         lines.append(f"| {c['case']} | {c['pair']} | {100 * c['bound']:.0f} % | {pct(c, 'max')} | "
                      f"{'yes' if c['met'] else 'no'} |")
+    if report.get("joint_criteria"):
+        lines += ["", "Both criteria at once: a curve within the bound of both baselines exists only where "
+                  "max / min of the two baselines' loads <= (1 + bound) / (1 - bound).", "",
+                  "| case | baselines | bound | largest max / min | limit | no such curve at (mm) |",
+                  "|---|---|---|---|---|---|"]
+        for j in report["joint_criteria"]:
+            at = ", ".join(f"{x:.2f}" for x in j["infeasible_at_mm"]) or "-"
+            ratio = "-" if j["max_ratio"] is None else f"{j['max_ratio']:.4f}"
+            lines.append(f"| {j['case']} | {' and '.join(j['baselines'])} | {100 * j['bound']:.0f} % | {ratio} | "
+                         f"{j['limit']:.4f} | {at} |")
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
 
@@ -309,11 +371,16 @@ def main(argv=None):
     unknown = [c for c in cases if c not in RUNS]
     if unknown:
         parser.error(f"unknown case(s) {unknown}; choose from {sorted(RUNS)}")
+    wanted = None if args.runs is None else set(args.runs.split(","))
+    if wanted is not None:
+        known = {run_name(*run) for case in cases for run in RUNS[case]}
+        if wanted - known:
+            parser.error(f"unknown run(s) {sorted(wanted - known)}; the cases' runs are {sorted(known)}")
     log = (lambda text: print(text, flush=True)) if comm.rank == 0 else (lambda text: None)
     report = {"cases": {}, "criteria": [], "ranks": comm.size}
     for case in cases:
         runs = [(m, r, flags) for m, r, flags in RUNS[case] if not (args.no_fine_efg and m == "efg" and r > 1)
-                and (args.runs is None or run_name(m, r, flags) in args.runs.split(","))]
+                and (wanted is None or run_name(m, r, flags) in wanted)]
         report["cases"][case] = run_case(case, runs, log, args.out, args.reuse)
     for case, a, b, bound in CRITERIA:
         if case in report["cases"]:
@@ -321,6 +388,19 @@ def main(argv=None):
             d = difference(runs[a], runs[b]) if a in runs and b in runs else None
             report["criteria"].append({"case": case, "pair": f"{a} vs {b}", "bound": bound,
                                        "met": d is not None and d["max"] <= bound, **(d or {"max": None})})
+    # Two criteria on one run with one bound (adaptive against fe and against efg): can any
+    # curve meet both where the two baselines are apart?
+    report["joint_criteria"] = []
+    for i, first in enumerate(report["criteria"]):
+        for second in report["criteria"][i + 1:]:
+            a1, b1 = first["pair"].split(" vs ")
+            a2, b2 = second["pair"].split(" vs ")
+            if first["case"] == second["case"] and a1 == a2 and first["bound"] == second["bound"]:
+                runs = report["cases"][first["case"]]["runs"]
+                if b1 in runs and b2 in runs:
+                    report["joint_criteria"].append({"case": first["case"], "baselines": [b1, b2],
+                                                     "bound": first["bound"],
+                                                     **joint_feasibility(runs[b1], runs[b2], first["bound"])})
     if comm.rank == 0:
         os.makedirs(args.out, exist_ok=True)
         with open(os.path.join(args.out, "coarse_vs_fine.json"), "w") as f:
@@ -330,7 +410,11 @@ def main(argv=None):
             plot_case(os.path.join(args.out, f"coarse_vs_fine_{case}.png"), case, data)
         for c in report["criteria"]:
             log(f"criterion {c['case']} {c['pair']}: max {100 * c['max']:.2f} % (bound {100 * c['bound']:.0f} %)"
-                if c["max"] is not None else f"criterion {c['case']} {c['pair']}: no common steps")
+                if c["max"] is not None else f"criterion {c['case']} {c['pair']}: not measured (a run left out or "
+                                             "no common steps)")
+        for j in report["joint_criteria"]:
+            log(f"both criteria in {j['case']}: no curve within {100 * j['bound']:.0f} % of {' and '.join(j['baselines'])}"
+                f" at {j['infeasible_at_mm'] or 'no'} mm (largest max/min {j['max_ratio']:.4f}, limit {j['limit']:.4f})")
     return report
 
 

@@ -222,6 +222,9 @@ class AdaptiveEvents:
         if not old.has_custom:
             raise ValueError("inserting EFG nodes: there is no EFG region")
         segments = np.asarray(segments, dtype=np.int64).reshape(-1, 2)
+        if np.any(segments[:, 0] < 0):
+            raise ValueError("add_efg_nodes(): the first id of each pair must be an EFG node (>= 0); "
+                             "(a, -1) marks an interior node")
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         contact_die = (np.full(len(segments), -1) if contact_die is None
                        else np.asarray(contact_die, dtype=np.int64).reshape(-1))

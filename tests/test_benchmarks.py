@@ -225,3 +225,29 @@ def test_coarse_vs_fine_difference_interpolates_shifted_steps():
     assert d["max"] == pytest.approx(max(relative)) and d["at_mm"] == 0.4
     assert d["mean"] == pytest.approx(np.mean(relative))
     assert difference(a, {"strokes_mm": [0.0], "loads": [1.0]}) is None
+
+
+def test_joint_feasibility_finds_baselines_too_far_apart():
+    joint = load("coarse_vs_fine").joint_feasibility
+    fe = {"strokes_mm": [0.0, 1.0, 2.0, 3.0], "loads": [1.0, 100.0, 100.0, 100.0]}
+    # 6 % apart at 1 mm (a load of 102.9 is within 3 % of both), 6.5 % at 2 mm (none is), 0 at 3 mm.
+    efg = {"strokes_mm": [0.0, 1.0, 2.0, 3.0], "loads": [5.0, 106.0, 106.5, 100.0]}
+    j = joint(fe, efg, 0.03)
+    assert j["limit"] == pytest.approx(1.03 / 0.97) and j["max_ratio"] == pytest.approx(1.065)
+    assert j["infeasible_at_mm"] == [2.0]
+    assert abs(102.9 / 100.0 - 1.0) <= 0.03 and abs(102.9 / 106.0 - 1.0) <= 0.03
+
+
+def test_coarse_vs_fine_difference_edge_cases():
+    module = load("coarse_vs_fine")
+    a = {"strokes_mm": [0.0, 0.4, 0.8], "loads": [1.0, 2.0, 3.0]}
+    # A run that stopped in its first step: nothing to compare, no crash.
+    assert module.difference(a, {"strokes_mm": [], "loads": []}) is None
+    assert module.difference(a, {"strokes_mm": [0.0], "loads": [1.0]}) is None
+    # Strokes equal to round-off on either side of a rounding boundary still match.
+    b = {"strokes_mm": [0.0, 0.4000004999, 0.8000005001], "loads": [1.0, 2.0, 3.0]}
+    d = module.difference(a, b)
+    assert d["steps"] == 2 and d["interpolated_steps"] == 0 and d["max"] == 0.0
+    # A stroke of a before b's first step after the touch is left out, not extrapolated.
+    late = {"strokes_mm": [0.0, 0.8], "loads": [1.0, 3.0]}
+    assert module.difference(a, late)["steps"] == 1

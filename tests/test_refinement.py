@@ -239,3 +239,5 @@ def test_densify_adds_the_midpoints_and_centres_of_the_new_cells():
         AdaptiveConversion(solver, densify_max_cells=-1)
     with pytest.raises(ValueError, match="pairs of EFG node ids"):   # interior rows are densify's
         solver.insert_boundary_nodes([[0, -1]], [[6.5, 7.5]])
+    with pytest.raises(ValueError, match="must be an EFG node"):
+        solver.add_efg_nodes([[-1, -1]], [[6.5, 7.5]])
