@@ -96,13 +96,33 @@ def run_name(method, resolution, flags=()):
     """``method-resolution``, then each flag without its dashes: ``adaptive-1-refine-zone-end-release``."""
     return "-".join([method, str(resolution)] + [flag.lstrip("-") for flag in flags])
 
+
 #: The issues' criteria: (case, run a, run b, bound).
 CRITERIA = [("upsetting", "efg-1", "fe-1", 0.02),
             ("forging", "adaptive-1", "fe-1", 0.03), ("forging", "adaptive-1", "efg-1", 0.03),
             ("extrusion", "adaptive-1", "fe-1", 0.03), ("extrusion", "adaptive-1", "efg-1", 0.03)]
 
 
-def fold_heights(solver, initial, comm):
+def side_node_heights(initial, comm):
+    """(n_local,) initial height (mm) above the bottom die of each side node, -inf for the others.
+
+    Side nodes are those at the smallest or largest x of the billet at the start.
+    Collective; computed once per run (the fold-over test of each step is then a
+    max over the contact set, :func:`fold_height`).
+
+    Args:
+        initial: (n_local, 2) node coordinates of the solver's view at the start (mm).
+        comm: the solver's communicator.
+    """
+    x = initial if len(initial) else np.full((1, 2), np.nan)      # a rank without nodes
+    x0, x1 = comm.allreduce(np.nanmin(x[:, 0]), op=MPI.MIN), comm.allreduce(np.nanmax(x[:, 0]), op=MPI.MAX)
+    y0 = comm.allreduce(np.nanmin(x[:, 1]), op=MPI.MIN)
+    tol = 1e-9 * max(x1 - x0, 1.0)
+    side = (np.abs(initial[:, 0] - x0) < tol) | (np.abs(initial[:, 0] - x1) < tol)
+    return np.where(side, initial[:, 1] - y0, -np.inf)
+
+
+def fold_height(solver, side_heights, comm):
     """Initial height (mm) above the bottom die of the highest side node now on the bottom die.
 
     0.0 when no side node but the bottom corners (initial height 0) touches it.
@@ -110,23 +130,15 @@ def fold_heights(solver, initial, comm):
 
     Args:
         solver: the upsetting solver after a step.
-        initial: (n_local, 2) node coordinates of the solver's view at the start (mm).
+        side_heights: :func:`side_node_heights` of the solver's view at the start.
         comm: the solver's communicator.
     """
     contact = solver.contact
-    bottom = [d.name for d in contact.dies].index("bottom")
-    active = contact.die_active[bottom]
-    if len(active) != len(initial):
-        raise ValueError(f"fold_heights(): {len(initial)} initial nodes, {len(active)} in the contact sets "
+    active = contact.die_active[[d.name for d in contact.dies].index("bottom")]
+    if len(active) != len(side_heights):
+        raise ValueError(f"fold_height(): {len(side_heights)} initial nodes, {len(active)} in the contact sets "
                          "(nodes were inserted?)")
-    x = initial if len(initial) else np.full((1, 2), np.nan)
-    x0, x1 = comm.allreduce(np.nanmin(x[:, 0]), op=MPI.MIN), comm.allreduce(np.nanmax(x[:, 0]), op=MPI.MAX)
-    y0 = comm.allreduce(np.nanmin(x[:, 1]), op=MPI.MIN)
-    tol = 1e-9 * max(x1 - x0, 1.0)
-    side = (np.abs(initial[:, 0] - x0) < tol) | (np.abs(initial[:, 0] - x1) < tol)
-    on_die = side & active
-    local = float(initial[on_die, 1].max() - y0) if np.any(on_die) else 0.0
-    return comm.allreduce(local, op=MPI.MAX)
+    return comm.allreduce(float(np.max(side_heights[active], initial=0.0)), op=MPI.MAX)
 
 
 def fold_strokes(strokes, heights, marks=FOLD_MARKS):
@@ -134,7 +146,7 @@ def fold_strokes(strokes, heights, marks=FOLD_MARKS):
 
     Args:
         strokes: die stroke at the end of each step (mm).
-        heights: fold-over height after each step (mm), see :func:`fold_heights`.
+        heights: fold-over height after each step (mm), see :func:`fold_height`.
     """
     strokes, heights = np.asarray(strokes, float), np.asarray(heights, float)
     result = {}
@@ -213,12 +225,12 @@ def run_upsetting(method, resolution):
                                       "--method", method, "--resolution", str(resolution), "--quiet"])
     start = time.perf_counter()
     billet, _, solver = demo_upsetting.build_model(args, comm)
-    initial = solver.disc.coordinates().copy()
+    side_heights = side_node_heights(solver.disc.coordinates(), comm)
     end_strokes, heights = [], []
 
     def record_fold(record):
         end_strokes.append(solver.stroke())
-        heights.append(fold_heights(solver, initial, comm))
+        heights.append(fold_height(solver, side_heights, comm))
 
     solver.run(args.reduction * billet.height, args.step * billet.height, callback=record_fold)
     wall = comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
@@ -235,7 +247,8 @@ def run_scene(module, method, resolution, flags=()):
     start = time.perf_counter()
     summary, strokes, loads = module.main(["--method", method, "--resolution", str(resolution), *flags,
                                            "--quiet", "--no-output-files"])
-    return {"wall_s": comm.allreduce(time.perf_counter() - start, op=MPI.MAX), "newton_iterations": summary["newton_iterations"],
+    return {"wall_s": comm.allreduce(time.perf_counter() - start, op=MPI.MAX),
+            "newton_iterations": summary["newton_iterations"],
             "final_stroke_mm": summary["final_stroke_mm"], "stopped_by": summary["stopped_by"],
             "conversions": [c["stroke_mm"] for c in summary["conversions"]],
             "strokes_mm": [float(s) for s in strokes], "loads": [float(f) for f in loads]}
@@ -246,11 +259,11 @@ SCENES = {"forging": demo_forging, "extrusion": demo_extrusion}
 
 def run_case(case, runs, log, out, reuse=False):
     """All runs of one case and every pairwise difference (``reuse``: read runs saved in ``out/runs``)."""
+    comm = MPI.COMM_WORLD
     results = {}
     for method, resolution, flags in runs:
         name = run_name(method, resolution, flags)
         saved = os.path.join(out, "runs", f"{case}_{name}.json")
-        comm = MPI.COMM_WORLD
         # Rank 0 reads the saved run (its file system need not be shared) and sends it.
         run = None
         if reuse and comm.rank == 0 and os.path.exists(saved):
@@ -269,7 +282,8 @@ def run_case(case, runs, log, out, reuse=False):
                     json.dump(run, f)
         results[name] = run
         log(f"{case:9s} {name:11s} {run['wall_s']:7.1f} s, {run['newton_iterations']:4d} its, "
-            f"to {run['final_stroke_mm']:.2f} mm" + (f", folds {run['fold_strokes_mm']}" if case == "upsetting" else ""))
+            f"to {run['final_stroke_mm']:.2f} mm"
+            + (f", folds {run['fold_strokes_mm']}" if case == "upsetting" else ""))
     pairs = {}
     names = list(results)
     for i, a in enumerate(names):
@@ -322,7 +336,8 @@ def write_markdown(path, report):
     mm = lambda d, key: "-" if d is None else f"{d[key]:.2f}"
     lines = ["# Paper-billet curves against finer models", ""]
     for case, data in report["cases"].items():
-        lines += [f"## {case}", "", "| run | wall (s) | Newton its | final stroke (mm) | notes |", "|---|---|---|---|---|"]
+        lines += [f"## {case}", "", "| run | wall (s) | Newton its | final stroke (mm) | notes |",
+                  "|---|---|---|---|---|"]
         for run in data["runs"].values():
             notes = ""
             if "fold_strokes_mm" in run:
@@ -391,16 +406,12 @@ def main(argv=None):
     # Two criteria on one run with one bound (adaptive against fe and against efg): can any
     # curve meet both where the two baselines are apart?
     report["joint_criteria"] = []
-    for i, first in enumerate(report["criteria"]):
-        for second in report["criteria"][i + 1:]:
-            a1, b1 = first["pair"].split(" vs ")
-            a2, b2 = second["pair"].split(" vs ")
-            if first["case"] == second["case"] and a1 == a2 and first["bound"] == second["bound"]:
-                runs = report["cases"][first["case"]]["runs"]
-                if b1 in runs and b2 in runs:
-                    report["joint_criteria"].append({"case": first["case"], "baselines": [b1, b2],
-                                                     "bound": first["bound"],
-                                                     **joint_feasibility(runs[b1], runs[b2], first["bound"])})
+    for i, (case, a, b1, bound) in enumerate(CRITERIA):
+        for case2, a2, b2, bound2 in CRITERIA[i + 1:]:
+            runs = report["cases"].get(case, {}).get("runs", {})
+            if (case2, a2, bound2) == (case, a, bound) and b1 in runs and b2 in runs:
+                report["joint_criteria"].append({"case": case, "baselines": [b1, b2], "bound": bound,
+                                                 **joint_feasibility(runs[b1], runs[b2], bound)})
     if comm.rank == 0:
         os.makedirs(args.out, exist_ok=True)
         with open(os.path.join(args.out, "coarse_vs_fine.json"), "w") as f:
@@ -413,8 +424,9 @@ def main(argv=None):
                 if c["max"] is not None else f"criterion {c['case']} {c['pair']}: not measured (a run left out or "
                                              "no common steps)")
         for j in report["joint_criteria"]:
-            log(f"both criteria in {j['case']}: no curve within {100 * j['bound']:.0f} % of {' and '.join(j['baselines'])}"
-                f" at {j['infeasible_at_mm'] or 'no'} mm (largest max/min {j['max_ratio']:.4f}, limit {j['limit']:.4f})")
+            log(f"both criteria in {j['case']}: no curve within {100 * j['bound']:.0f} % of "
+                f"{' and '.join(j['baselines'])} at {j['infeasible_at_mm'] or 'no'} mm "
+                f"(largest max/min {j['max_ratio']:.4f}, limit {j['limit']:.4f})")
     return report
 
 
